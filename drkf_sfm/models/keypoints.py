@@ -1,0 +1,80 @@
+"""From dense maps to keypoints: NMS, border removal, top-k, sub-pixel refinement, sampling."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def simple_nms(scores: torch.Tensor, radius: int) -> torch.Tensor:
+    """Keep local maxima of ``scores`` (B, 1, H, W) in a (2r+1)^2 window; others set to 0."""
+    if radius <= 0:
+        return scores
+    pooled = F.max_pool2d(scores, kernel_size=2 * radius + 1, stride=1, padding=radius)
+    return torch.where(scores == pooled, scores, torch.zeros_like(scores))
+
+
+def refine_subpixel(scores: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """Soft-argmax of the 3x3 score window around integer keypoints ``xy`` (N, 2) of a (H, W) map."""
+    h, w = scores.shape
+    offsets = torch.tensor([-1, 0, 1], device=xy.device)
+    dy, dx = torch.meshgrid(offsets, offsets, indexing="ij")
+    xs = (xy[:, 0:1].long() + dx.reshape(1, -1)).clamp(0, w - 1)
+    ys = (xy[:, 1:2].long() + dy.reshape(1, -1)).clamp(0, h - 1)
+    patch = scores[ys, xs]  # (N, 9)
+    weights = torch.softmax(patch / 0.1, dim=1)  # temperature on [0,1] scores: peaky but smooth
+    delta = torch.stack([(weights * dx.reshape(1, -1)).sum(1), (weights * dy.reshape(1, -1)).sum(1)], 1)
+    return xy + delta.clamp(-0.5, 0.5)
+
+
+def sample_descriptors(descriptors: torch.Tensor, xy: torch.Tensor, cell: int) -> torch.Tensor:
+    """Bilinearly sample a (D, h, w) descriptor map at pixel positions ``xy`` (N, 2); (N, D), L2-normed.
+
+    Descriptor cell (i, j) describes pixel centre (cell*j + (cell-1)/2, cell*i + (cell-1)/2).
+    """
+    d, h, w = descriptors.shape
+    grid = torch.stack([(xy[:, 0] + 0.5) / (cell * w), (xy[:, 1] + 0.5) / (cell * h)], -1) * 2 - 1
+    out = F.grid_sample(descriptors[None], grid[None, None].to(descriptors.dtype), mode="bilinear",
+                        padding_mode="border", align_corners=False)
+    return F.normalize(out[0, :, 0].t(), dim=1)
+
+
+def extract_keypoints(
+    scores: torch.Tensor,
+    descriptors: torch.Tensor,
+    max_keypoints: int = 4096,
+    nms_radius: int = 4,
+    border: int = 4,
+    threshold: float = 0.0,
+    cell: int = 8,
+    subpixel: bool = True,
+) -> list[dict[str, torch.Tensor]]:
+    """Keypoints from dense maps, one dict per batch element.
+
+    Args:
+        scores: (B, 1, H, W) detection scores in [0, 1].
+        descriptors: (B, D, ceil(H/cell), ceil(W/cell)) dense descriptors.
+    Returns:
+        ``keypoints`` (N, 2) x, y in input pixels (top-left pixel centre = 0, 0), ``scores`` (N),
+        ``descriptors`` (N, D), sorted by decreasing score.
+    """
+    b, _, h, w = scores.shape
+    nms = simple_nms(scores, nms_radius)
+    if border > 0:
+        mask = torch.zeros_like(nms, dtype=torch.bool)
+        mask[..., border:h - border, border:w - border] = True
+        nms = torch.where(mask, nms, torch.zeros_like(nms))
+    out = []
+    for i in range(b):
+        flat = nms[i, 0].reshape(-1)
+        k = min(max_keypoints, flat.numel()) if max_keypoints > 0 else flat.numel()
+        vals, idx = torch.topk(flat, k)
+        keep = vals > threshold
+        vals, idx = vals[keep], idx[keep]
+        xy = torch.stack([idx % w, idx // w], 1).to(scores.dtype)
+        if subpixel and len(xy):
+            xy = refine_subpixel(scores[i, 0], xy)
+        desc = sample_descriptors(descriptors[i], xy, cell) if len(xy) else \
+            descriptors.new_zeros((0, descriptors.shape[1]))
+        out.append({"keypoints": xy, "scores": vals, "descriptors": desc})
+    return out
