@@ -1,0 +1,159 @@
+"""RKF re-parameterization, rotation equivariance, MOFA and keypoint extraction."""
+
+import math
+
+import pytest
+import torch
+
+from drkf_sfm.models import MOFA, RKFConv2d, build_model, set_explicit
+from drkf_sfm.models.rkf import rotate_kernel
+
+torch.manual_seed(0)
+torch.set_num_threads(1)
+
+
+def rot(x, k=1):
+    return torch.rot90(x, k, dims=(-2, -1))
+
+
+def randomize_bn(model):
+    """Non-trivial BatchNorm statistics, so that eval-mode BN is part of what is tested."""
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.1, 0.1)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.1, 0.1)
+    return model
+
+
+@pytest.mark.parametrize("fusion", ["sum", "learned"])
+@pytest.mark.parametrize("n_rot", [4, 8])
+def test_rkf_layer_fold_matches_branches(fusion, n_rot):
+    layer = RKFConv2d(5, 7, 3, n_rot=n_rot, fusion=fusion)
+    if fusion == "learned":
+        layer.branch_weight.data.uniform_(-1, 1)
+    x = torch.randn(2, 5, 19, 23)
+    layer.explicit = True
+    y_branches = layer(x)
+    conv = layer.to_conv()
+    assert isinstance(conv, torch.nn.Conv2d)
+    torch.testing.assert_close(conv(x), y_branches, atol=1e-5, rtol=1e-5)
+    layer.explicit = False
+    torch.testing.assert_close(layer(x), y_branches, atol=1e-5, rtol=1e-5)
+
+
+def test_rkf_folded_forward_has_same_gradients():
+    layer = RKFConv2d(3, 4, 3, fusion="learned")
+    x = torch.randn(1, 3, 12, 12)
+    grads = []
+    for explicit in (True, False):
+        layer.zero_grad()
+        layer.explicit = explicit
+        (layer(x) ** 2).sum().backward()
+        grads.append((layer.weight.grad.clone(), layer.branch_weight.grad.clone()))
+    torch.testing.assert_close(grads[0][0], grads[1][0], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(grads[0][1], grads[1][1], atol=1e-4, rtol=1e-4)
+
+
+def test_rkf_layer_equivariance_n4():
+    layer = RKFConv2d(3, 6, 3, n_rot=4, fusion="sum")
+    layer.explicit = True
+    x = torch.randn(1, 3, 16, 20)
+    for k in range(1, 4):
+        torch.testing.assert_close(layer(rot(x, k)), rot(layer(x), k), atol=1e-5, rtol=1e-5)
+
+
+def test_plain_conv_is_not_equivariant():
+    """Guards the equivariance test: it must be able to fail."""
+    conv = torch.nn.Conv2d(3, 6, 3, padding=1)
+    x = torch.randn(1, 3, 16, 16)
+    assert (conv(rot(x)) - rot(conv(x))).abs().max() > 1e-2
+
+
+def test_rotate_kernel_bilinear_agrees_with_rot90():
+    w = torch.randn(4, 2, 3, 3)
+    near = rotate_kernel(w, math.pi / 2 + 1e-6)  # takes the resampling path
+    torch.testing.assert_close(near, rot(w), atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("fusion", ["sum", "learned"])
+@pytest.mark.parametrize("size", [(64, 96), (61, 90)])
+def test_network_deploy_is_exact(fusion, size):
+    model = randomize_bn(build_model("rkf", fusion=fusion)).eval()
+    for m in model.modules():
+        if isinstance(m, RKFConv2d) and m.branch_weight is not None:
+            m.branch_weight.data.uniform_(-1, 1)
+    set_explicit(model, True)
+    deployed = model.deploy().eval()
+    assert not any(isinstance(m, RKFConv2d) for m in deployed.modules())
+    assert set(deployed.state_dict()) == set(build_model("base").state_dict())
+    x = torch.rand(1, 1, *size)
+    with torch.no_grad():
+        a, b = model.dense(x), deployed.dense(x)
+    h, w = size
+    assert a["descriptors"].shape == (1, 128, math.ceil(h / 8), math.ceil(w / 8))
+    assert a["scores"].shape == (1, 1, h, w)
+    torch.testing.assert_close(b["descriptors"], a["descriptors"], atol=1e-4, rtol=0)
+    torch.testing.assert_close(b["scores"], a["scores"], atol=1e-4, rtol=0)
+
+
+def test_network_equivariance_rkf_sum():
+    model = randomize_bn(build_model("rkf", fusion="sum")).eval()
+    x = torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        ref = model.dense(x)["descriptors"]
+        for k in range(1, 4):
+            out = model.dense(rot(x, k))["descriptors"]
+            torch.testing.assert_close(out, rot(ref, k), atol=1e-5, rtol=1e-4)
+
+
+def test_base_network_is_not_equivariant():
+    model = randomize_bn(build_model("base")).eval()
+    x = torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        d = model.dense(rot(x))["descriptors"] - rot(model.dense(x)["descriptors"])
+    assert d.abs().max() > 1e-2
+
+
+def test_mofa_equivariance_with_base():
+    mofa = MOFA(randomize_bn(build_model("base")).eval(), n_rot=4)
+    x = torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        ref = mofa.dense(x)
+        for k in range(1, 4):
+            out = mofa.dense(rot(x, k))
+            torch.testing.assert_close(out["descriptors"], rot(ref["descriptors"], k), atol=1e-5, rtol=1e-4)
+            torch.testing.assert_close(out["scores"], rot(ref["scores"], k), atol=1e-5, rtol=1e-4)
+    # Descriptors stay unit-norm after averaging.
+    torch.testing.assert_close(ref["descriptors"].norm(dim=1), torch.ones_like(ref["descriptors"][:, 0]))
+
+
+def test_mofa_other_n_rot_runs():
+    mofa = MOFA(build_model("base").eval(), n_rot=8)
+    with torch.no_grad():
+        out = mofa.dense(torch.rand(1, 1, 61, 83))
+    assert out["descriptors"].shape == (1, 128, 8, 11) and out["scores"].shape == (1, 1, 61, 83)
+    assert torch.isfinite(out["descriptors"]).all()
+
+
+def test_extract_shapes_topk_and_border():
+    model = build_model("base").eval()
+    x = torch.rand(1, 1, 120, 160)
+    out = model.extract(x, max_keypoints=100, border=6)
+    kp = out["keypoints"]
+    assert kp.shape == (100, 2) and out["scores"].shape == (100,) and out["descriptors"].shape == (100, 128)
+    assert (kp[:, 0] >= 5.5).all() and (kp[:, 0] <= 160 - 6 - 0.5).all()
+    assert (kp[:, 1] >= 5.5).all() and (kp[:, 1] <= 120 - 6 - 0.5).all()
+    assert torch.all(out["scores"][:-1] >= out["scores"][1:])
+    torch.testing.assert_close(out["descriptors"].norm(dim=1), torch.ones(100))
+    many = model.extract(x, max_keypoints=100000)
+    assert 100 < len(many["keypoints"]) < 120 * 160 / 4  # NMS thins the map
+
+
+def test_extract_rejects_images_smaller_than_a_cell():
+    model = build_model("base").eval()
+    with pytest.raises(ValueError, match="smaller than one"):
+        model.extract(torch.rand(1, 1, 7, 40))
+    with pytest.raises(ValueError, match="smaller than one"):
+        MOFA(model).extract(torch.rand(1, 1, 40, 5))
