@@ -1,0 +1,208 @@
+"""The training loop for the four stages: base, rkf, dbase (distilled base) and drkf.
+
+Checkpoints hold model, optimizer and step; data is a pure function of (seed, step), so a
+resumed run continues exactly as an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from ..models import MOFA, build_model, load_model, save_model
+from .data import HomographyPairs, batch, default_train_dirs, load_images
+from .losses import descriptor_loss, detector_losses, distillation_loss
+
+STAGES = {
+    # stage: (variant, distilled)
+    "base": ("base", False),
+    "rkf": ("rkf", False),
+    "dbase": ("base", True),
+    "drkf": ("rkf", True),
+}
+
+
+@dataclass
+class TrainConfig:
+    stage: str = "base"
+    output: str = "runs/base"
+    images: list = field(default_factory=list)  # empty: default training folders
+    iterations: int = 3000
+    batch_size: int = 8
+    crop: int = 160
+    lr: float = 1e-3
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 2
+    fusion: str = "learned"
+    fusion_init: str = "asym"
+    n_rot: int = 4
+    desc_loss: str = "infonce"
+    lambda1: float = 1.0
+    lambda2: float = 1.0
+    w_rep: float = 1.0
+    w_peak: float = 0.5
+    teacher: str = ""  # weights of the trained base model (distilled stages)
+    init: str = ""  # optional weights to start from
+    checkpoint_every: int = 250
+    max_side: int = 1200
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class Trainer:
+    """One stage of training; ``step()`` runs one optimisation step and returns its losses."""
+
+    def __init__(self, cfg: TrainConfig, images=None):
+        if cfg.stage not in STAGES:
+            raise ValueError(f"unknown stage {cfg.stage!r}; choose from {list(STAGES)}")
+        self.cfg = cfg
+        torch.manual_seed(cfg.seed)
+        self.device = _device(cfg.device)
+        variant, self.distilled = STAGES[cfg.stage]
+        extra = {"fusion": cfg.fusion, "fusion_init": cfg.fusion_init} if variant == "rkf" else {}
+        self.model = build_model(variant, n_rot=cfg.n_rot, **extra).to(self.device).train()
+        if cfg.init:
+            self.model.load_state_dict(load_model(cfg.init).state_dict(), strict=False)
+        self.teacher = None
+        if self.distilled:
+            if not cfg.teacher:
+                raise ValueError(f"stage {cfg.stage} needs --teacher (weights of the trained base model)")
+            self.teacher = MOFA(load_model(cfg.teacher).to(self.device).eval(), cfg.n_rot)
+            for p in self.teacher.parameters():
+                p.requires_grad_(False)
+        if images is None:
+            dirs = [Path(d) for d in cfg.images] or default_train_dirs()
+            images = load_images(dirs, cfg.max_side)
+        self.data = HomographyPairs(images, crop=cfg.crop, seed=cfg.seed)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self._lr_factor)
+        self.step_idx = 0
+
+    def _lr_factor(self, step: int) -> float:
+        warm = min(1.0, (step + 1) / 100)  # short warm-up: BN statistics settle first
+        return warm * 0.5 * (1 + math.cos(math.pi * min(step, self.cfg.iterations) / self.cfg.iterations))
+
+    def losses(self, step: int) -> dict[str, torch.Tensor]:
+        img0, img1, H, m0, m1 = (t.to(self.device) for t in batch(self.data, step, self.cfg.batch_size))
+        both = self.model.dense(torch.cat([img0, img1]))
+        b = img0.shape[0]
+        out0 = {k: v[:b] for k, v in both.items()}
+        out1 = {k: v[b:] for k, v in both.items()}
+        terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=self.cfg.desc_loss)}
+        rep, peak = detector_losses(out0, out1, H, m0, m1)
+        terms["rep"], terms["peak"] = self.cfg.w_rep * rep, self.cfg.w_peak * peak
+        if self.teacher is not None:
+            with torch.no_grad():
+                t = self.teacher.dense(torch.cat([img0, img1]))
+            d, s = distillation_loss(both, t, self.cfg.lambda1)
+            terms["dis_desc"], terms["dis_score"] = self.cfg.lambda2 * d, self.cfg.lambda2 * s
+        terms["total"] = sum(terms.values())
+        return terms
+
+    def step(self) -> dict[str, float]:
+        self.model.train()
+        terms = self.losses(self.step_idx)
+        self.opt.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 5.0)
+        self.opt.step()
+        self.sched.step()
+        self.step_idx += 1
+        return {k: float(v.detach()) for k, v in terms.items()}
+
+    def state(self) -> dict:
+        return {"model": self.model.state_dict(), "opt": self.opt.state_dict(),
+                "sched": self.sched.state_dict(), "step": self.step_idx, "config": asdict(self.cfg)}
+
+    def load_state(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.opt.load_state_dict(state["opt"])
+        self.sched.load_state_dict(state["sched"])
+        self.step_idx = state["step"]
+
+
+def _save_checkpoint(trainer: Trainer, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(trainer.state(), tmp)
+    tmp.replace(path)  # a kill mid-write never leaves a truncated checkpoint
+
+
+def plot_losses(log_path: Path, png_path: Path) -> None:
+    """Loss curves (smoothed) of a training log as a PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    with open(log_path) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    steps = np.array([int(r["step"]) for r in rows])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key in rows[0]:
+        if key in ("step", "time"):
+            continue
+        y = np.array([float(r[key]) for r in rows])
+        k = max(1, len(y) // 50)
+        ys = np.convolve(y, np.ones(k) / k, mode="valid")
+        ax.plot(steps[k - 1:], ys, label=key)
+    ax.set_xlabel("iteration"); ax.set_ylabel("loss"); ax.set_yscale("log"); ax.legend(); ax.grid(alpha=0.3)
+    ax.set_title(png_path.parent.name)
+    fig.tight_layout(); fig.savefig(png_path, dpi=110); plt.close(fig)
+
+
+def train(cfg: TrainConfig, images=None, progress: bool = True) -> Path:
+    """Run (or resume) one stage; writes checkpoint.pt, log.csv, losses.png, model.pt (deployed)."""
+    out = Path(cfg.output)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    trainer = Trainer(cfg, images)
+    ckpt, log = out / "checkpoint.pt", out / "log.csv"
+    if ckpt.exists():
+        trainer.load_state(torch.load(ckpt, map_location=trainer.device, weights_only=False))
+        print(f"resuming {cfg.stage} from step {trainer.step_idx}")
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    t_start = time.time()
+    fields = None
+    bar = tqdm(total=cfg.iterations, initial=trainer.step_idx, desc=f"train {cfg.stage}", disable=not progress)
+    try:
+        while trainer.step_idx < cfg.iterations:
+            terms = trainer.step()
+            bar.update(1)
+            bar.set_postfix(loss=f"{terms['total']:.3f}")
+            row = {"step": trainer.step_idx, "time": round(time.time() - t_start, 2), **terms}
+            if fields is None:
+                fields = list(row)
+                new = not log.exists() or trainer.step_idx == 1
+                f = open(log, "w" if new else "a", newline="")
+                writer = csv.DictWriter(f, fieldnames=fields)
+                if new:
+                    writer.writeheader()
+            writer.writerow(row)
+            if trainer.step_idx % cfg.checkpoint_every == 0 or trainer.step_idx == cfg.iterations:
+                f.flush()
+                _save_checkpoint(trainer, ckpt)
+                plot_losses(log, out / "losses.png")
+    finally:
+        bar.close()
+        if fields is not None:
+            f.close()
+    model = trainer.model.eval()
+    deployed = model.deploy() if hasattr(model, "deploy") else model
+    meta = {"stage": cfg.stage, "iterations": cfg.iterations, "config": asdict(cfg),
+            "device": str(trainer.device), "threads": cfg.threads,
+            "train_seconds_this_run": round(time.time() - t_start, 1)}
+    return save_model(deployed.cpu(), out / "model.pt", meta)

@@ -1,0 +1,141 @@
+"""Training losses: L_ori (description + detection) and the MOFA distillation loss L_dis.
+
+L_ori follows D2-Net/ASLFeat: a ranking loss on the 1/8 descriptor grid whose terms are weighted
+by the product of the two detection scores at each ground-truth correspondence,
+``w_c = s_c s'_c / sum_q s_q s'_q``. The ranking loss is ``infonce`` (softmax cross-entropy of
+each correspondence against all others in the pair; it trains from scratch) or ``triplet``
+(D2-Net's hardest-in-batch margin loss; from scratch it tends to sit at the margin).
+
+The score weighting alone does not make keypoints repeatable or well localised, so the detector
+also gets R2D2's two self-supervised terms (Revaud et al. 2019): repeatability (cosine
+similarity of the two score maps over local windows, after warping one onto the other) and
+peakiness (local max minus local mean). They need no pseudo ground truth, cost two poolings, and
+act on the full-resolution map that the cell softmax of the detector head produces.
+
+L_dis (paper, "Knowledge Distillation"): mean L2 distance between student and teacher descriptor
+maps plus lambda1 times the local cross-entropy between the softmaxes over the 8x8 sub-pixels of
+each cell (inverse pixel shuffle of the score logits). We subtract the teacher's entropy (a
+constant for the student), so the score term is a KL divergence: same gradients, zero at equality.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+CELL = 8
+
+
+def warp_points(H: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """Apply (B, 3, 3) homographies to (B, N, 2) points."""
+    ones = torch.ones_like(xy[..., :1])
+    p = torch.cat([xy, ones], -1) @ H.transpose(1, 2)
+    return p[..., :2] / p[..., 2:].clamp(min=1e-8)
+
+
+def _grid_points(h: int, w: int, device) -> torch.Tensor:
+    """(h*w, 2) pixel centres of the descriptor cells."""
+    ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
+    return torch.stack([xs, ys], -1).reshape(-1, 2).float() * CELL + (CELL - 1) / 2
+
+
+def _sample(maps: torch.Tensor, xy: torch.Tensor, size_hw) -> torch.Tensor:
+    """Bilinear samples (B, C, N) of maps at pixel positions xy (B, N, 2) of an image of size_hw."""
+    h, w = size_hw
+    grid = torch.stack([(xy[..., 0] + 0.5) / w, (xy[..., 1] + 0.5) / h], -1) * 2 - 1
+    return F.grid_sample(maps, grid[:, None], mode="bilinear", align_corners=False)[:, :, 0]
+
+
+def correspondences(H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor, grid_hw, image_hw):
+    """Cell centres of view 0, their positions in view 1 and a validity mask."""
+    b = H.shape[0]
+    p0 = _grid_points(*grid_hw, H.device)[None].expand(b, -1, -1)
+    p1 = warp_points(H, p0)
+    h, w = image_hw
+    inside = (p1[..., 0] > 4) & (p1[..., 0] < w - 5) & (p1[..., 1] > 4) & (p1[..., 1] < h - 5)
+    m0 = _sample(mask0.float(), p0, image_hw)[:, 0] > 0.99
+    m1 = _sample(mask1.float(), p1, image_hw)[:, 0] > 0.99
+    return p0, p1, inside & m0 & m1
+
+
+def descriptor_loss(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor,
+                    kind: str = "infonce", temperature: float = 0.05, margin: float = 1.0,
+                    safe_radius: float = 12.0, score_weighting: bool = True) -> torch.Tensor:
+    """Score-weighted ranking loss over ground-truth correspondences (see module docstring)."""
+    d0, d1 = out0["descriptors"], out1["descriptors"]
+    image_hw = out0["scores"].shape[-2:]
+    p0, p1, valid = correspondences(H, mask0, mask1, d0.shape[-2:], image_hw)
+    f0_all = d0.flatten(2)  # (B, D, N)
+    f1_all = F.normalize(_sample(d1, p1, image_hw), dim=1)
+    s0 = F.max_pool2d(out0["scores"], CELL).flatten(2)[:, 0]  # best score in each cell
+    s1 = _sample(F.max_pool2d(out1["scores"], CELL, stride=1, padding=CELL // 2)[..., :image_hw[0], :image_hw[1]],
+                 p1, image_hw)[:, 0]
+    losses = []
+    for i in range(H.shape[0]):
+        v = valid[i]
+        if v.sum() < 8:
+            continue
+        f0, f1, q = f0_all[i][:, v].t(), f1_all[i][:, v].t(), p1[i][v]
+        far = torch.cdist(q, q) > safe_radius  # negatives must not be near the true match
+        sim = f0 @ f1.t()
+        if kind == "infonce":
+            eye = torch.eye(len(q), dtype=torch.bool, device=q.device)
+            logits = (sim / temperature).masked_fill(~(far | eye), float("-inf"))
+            target = torch.arange(len(q), device=q.device)
+            per = 0.5 * (F.cross_entropy(logits, target, reduction="none")
+                         + F.cross_entropy(logits.t(), target, reduction="none"))
+        elif kind == "triplet":
+            dist = torch.sqrt((2 - 2 * sim).clamp(min=1e-6))
+            pos = dist.diagonal()
+            big = dist.max().detach() + 10
+            neg0 = torch.where(far, dist, big).min(1).values
+            neg1 = torch.where(far, dist, big).min(0).values
+            per = F.relu(margin + pos - torch.minimum(neg0, neg1))
+        else:
+            raise ValueError(f"unknown descriptor loss {kind!r}")
+        if score_weighting:
+            w = s0[i][v] * s1[i][v]
+            losses.append((w / w.sum().clamp(min=1e-8) * per).sum())
+        else:
+            losses.append(per.mean())
+    if not losses:
+        return d0.sum() * 0
+    return torch.stack(losses).mean()
+
+
+def detector_losses(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor,
+                    window: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
+    """R2D2 repeatability and peakiness losses on the full-resolution score maps."""
+    s0, s1 = out0["scores"], out1["scores"]
+    b, _, h, w = s0.shape
+    ys, xs = torch.meshgrid(torch.arange(h, device=s0.device), torch.arange(w, device=s0.device), indexing="ij")
+    p0 = torch.stack([xs, ys], -1).reshape(1, -1, 2).float().expand(b, -1, -1)
+    p1 = warp_points(H, p0)
+    s1w = _sample(s1, p1, (h, w)).reshape(b, 1, h, w)
+    v1 = _sample(mask1.float(), p1, (h, w)).reshape(b, 1, h, w)
+    valid = (mask0.float() * (v1 > 0.99).float())
+    a, c = s0 * valid, s1w * valid
+    num = F.avg_pool2d(a * c, window)
+    den = torch.sqrt((F.avg_pool2d(a * a, window) * F.avg_pool2d(c * c, window)).clamp(min=1e-12))
+    cover = F.avg_pool2d(valid, window) > 0.5
+    cos = (num / den)[cover]
+    rep = 1 - cos.mean() if cos.numel() else s0.sum() * 0
+    peak = 0
+    for s in (s0, s1):
+        peak = peak + 1 - (F.max_pool2d(s, window + 1, 1, window // 2) - F.avg_pool2d(s, window + 1, 1, window // 2)).mean()
+    return rep, peak / 2
+
+
+def distillation_loss(student: dict, teacher: dict, lambda1: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(descriptor term, score term) of L_dis; L_dis = desc + lambda1 * score."""
+    desc = (student["descriptors"] - teacher["descriptors"]).norm(dim=1).mean()
+    ls, lt = student["logits"], teacher["logits"]
+    h, w = ls.shape[-2:]
+    ph, pw = (-h) % CELL, (-w) % CELL
+    if ph or pw:
+        ls, lt = F.pad(ls, (0, pw, 0, ph)), F.pad(lt, (0, pw, 0, ph))
+    log_ps = F.log_softmax(F.pixel_unshuffle(ls, CELL), dim=1)
+    log_pt = F.log_softmax(F.pixel_unshuffle(lt, CELL), dim=1)
+    # Cross-entropy minus the teacher's entropy (= KL): same gradient, and zero when equal.
+    score = (log_pt.exp() * (log_pt - log_ps)).sum(1).mean()
+    return desc, lambda1 * score

@@ -1,0 +1,112 @@
+"""Training recipe: smoke run, exact resume, distillation loss, data ground truth."""
+
+import numpy as np
+import pytest
+import torch
+
+from drkf_sfm.models import MOFA, build_model, save_model
+from drkf_sfm.train.data import HomographyPairs
+from drkf_sfm.train.loop import TrainConfig, Trainer, train
+from drkf_sfm.train.losses import distillation_loss, warp_points
+
+torch.set_num_threads(1)
+
+
+def tiny_images(n=3, size=200, seed=0):
+    """Blobs on a gradient: texture at several scales, not rotation symmetric."""
+    rng = np.random.default_rng(seed)
+    import cv2
+    out = []
+    for _ in range(n):
+        img = np.zeros((size, size), np.float32)
+        for _ in range(60):
+            c = rng.integers(0, size, 2)
+            cv2.circle(img, (int(c[0]), int(c[1])), int(rng.integers(2, 12)), float(rng.uniform(0.2, 1)), -1)
+        img = cv2.GaussianBlur(img, (0, 0), 1.0) + np.linspace(0, 0.3, size)[None]
+        out.append((np.clip(img, 0, 1) * 255).astype(np.uint8))
+    return out
+
+
+def make_trainer(tmp_path, stage="base", **kw):
+    cfg = TrainConfig(stage=stage, output=str(tmp_path / stage), iterations=20, batch_size=2, crop=64,
+                      threads=1, checkpoint_every=10, **kw)
+    return Trainer(cfg, images=tiny_images())
+
+
+def test_pairs_ground_truth_homography():
+    """The stored H maps view-0 content onto view-1 content (bright blob centroid test)."""
+    img = np.zeros((300, 300), np.uint8)
+    img[140:150, 170:180] = 255
+    data = HomographyPairs([img], crop=128, seed=3, base_scale=(0.8, 0.9))
+    for i in range(10):
+        v0, v1, H, m0, m1 = data[i]
+        a, b = v0[0].numpy(), v1[0].numpy()
+        if a.max() < 0.6 or b.max() < 0.6:
+            continue
+        ya, xa = np.nonzero(a > 0.5 * a.max())
+        yb, xb = np.nonzero(b > 0.5 * b.max())
+        pa = torch.tensor([[[xa.mean(), ya.mean()]]], dtype=torch.float32)
+        pb = warp_points(H[None], pa)[0, 0].numpy()
+        assert np.linalg.norm(pb - [xb.mean(), yb.mean()]) < 2.5
+        break
+    else:
+        pytest.fail("no sample kept the blob in both views")
+
+
+def test_smoke_loss_decreases(tmp_path):
+    tr = make_trainer(tmp_path)
+    with torch.no_grad():
+        before = tr.losses(0)["total"].item()
+    for _ in range(20):
+        tr.step_idx = 0  # the same batch every step: the loss must go down
+        tr.step()
+    with torch.no_grad():
+        after = tr.losses(0)["total"].item()
+    assert after < 0.9 * before, (before, after)
+
+
+def test_resume_gives_identical_next_losses(tmp_path):
+    a = make_trainer(tmp_path)
+    for _ in range(3):
+        a.step()
+    torch.save(a.state(), tmp_path / "ckpt.pt")
+    next_a = a.step()
+    b = make_trainer(tmp_path)
+    b.load_state(torch.load(tmp_path / "ckpt.pt", weights_only=False))
+    next_b = b.step()
+    assert next_a == next_b
+
+
+def test_train_writes_checkpoint_log_and_deployed_model(tmp_path):
+    cfg = TrainConfig(stage="rkf", output=str(tmp_path / "rkf"), iterations=12, batch_size=2, crop=64,
+                      threads=1, checkpoint_every=6)
+    path = train(cfg, images=tiny_images(), progress=False)
+    assert (tmp_path / "rkf" / "checkpoint.pt").exists() and (tmp_path / "rkf" / "losses.png").exists()
+    rows = (tmp_path / "rkf" / "log.csv").read_text().strip().splitlines()
+    assert len(rows) == 13
+    from drkf_sfm.models import load_model
+    model = load_model(str(path))
+    assert model.cfg.variant == "base"  # deployed: plain convolutions
+    # a second call resumes from the finished checkpoint and does no more steps
+    train(cfg, images=tiny_images(), progress=False)
+    assert len((tmp_path / "rkf" / "log.csv").read_text().strip().splitlines()) == 13
+
+
+def test_distillation_zero_when_student_equals_teacher():
+    model = build_model("base").eval()
+    x = torch.rand(2, 1, 48, 56)
+    with torch.no_grad():
+        out = model.dense(x)
+        d, s = distillation_loss(out, out)
+        assert d.item() == 0 and abs(s.item()) < 1e-6
+        other = build_model("base").eval().dense(x)
+        d2, s2 = distillation_loss(other, out)
+    assert d2.item() > 0.01 and s2.item() > 1e-4
+
+
+def test_distilled_stage_runs_with_mofa_teacher(tmp_path):
+    teacher = save_model(build_model("base"), tmp_path / "teacher.pt")
+    tr = make_trainer(tmp_path, stage="drkf", teacher=str(teacher))
+    assert isinstance(tr.teacher, MOFA)
+    terms = tr.step()
+    assert terms["dis_desc"] > 0 and np.isfinite(terms["total"])
