@@ -1,0 +1,114 @@
+"""Sub-commands ``reconstruct``, ``import`` and ``map``: thin calls into ``drkf_sfm.sfm``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..errors import UserError
+from .database import CAMERA_MODES, DEFAULT_GPS_STD
+
+DEFAULT_FEATURES = "drkf"
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--camera-mode", choices=CAMERA_MODES, default="per-camera",
+                   help="one camera per make/model/size (default), one for all, or per image")
+    p.add_argument("--gps-std", type=float, nargs=2, metavar=("H", "V"),
+                   default=list(DEFAULT_GPS_STD),
+                   help="GPS standard deviation in metres, horizontal and vertical "
+                        "(default %(default)s)")
+    p.add_argument("--no-priors", action="store_true",
+                   help="do not use EXIF GPS as pose priors in bundle adjustment")
+    p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the SfM sub-commands to the ``drkf-sfm`` parser."""
+    p = subparsers.add_parser(
+        "reconstruct", help="photos -> geo-registered COLMAP model (all stages)",
+        description="Extract features, pair, match, import into COLMAP, map, geo-register "
+                    "to EXIF GPS and write a report. Re-run the same command to continue.")
+    p.add_argument("images", type=Path, help="folder of photos")
+    p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
+    p.add_argument("--features", default=DEFAULT_FEATURES,
+                   help="feature conf (default %(default)s; e.g. drkf-mofa, base, sift)")
+    p.add_argument("--pairs", choices=("gps", "exhaustive", "sequential"), default="gps")
+    p.add_argument("--num-neighbors", type=int, default=20)
+    p.add_argument("--max-keypoints", type=int, default=4096)
+    p.add_argument("--resize-max", type=int, default=1600)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--overwrite", action="store_true", help="redo every stage")
+    _add_common(p)
+    p.set_defaults(func=_reconstruct)
+
+    p = subparsers.add_parser(
+        "import", help="features.h5 + matches.h5 -> verified COLMAP database",
+        description="Import features and matches (ours or hloc's) into a new COLMAP "
+                    "database, with EXIF focal priors and GPS pose priors, and verify them.")
+    p.add_argument("images", type=Path, help="folder of photos")
+    p.add_argument("--database", type=Path, required=True)
+    p.add_argument("--features", type=Path, required=True, help="features .h5")
+    p.add_argument("--matches", type=Path, required=True, help="matches .h5")
+    p.add_argument("--pairs", type=Path, required=True, help="pairs .txt")
+    _add_common(p)
+    p.set_defaults(func=_import)
+
+    p = subparsers.add_parser(
+        "map", help="COLMAP database -> model, geo-registration and report",
+        description="Incremental mapping of a database made by 'import', then "
+                    "geo-registration to EXIF GPS and report.json / overview.png.")
+    p.add_argument("images", type=Path, help="folder of photos")
+    p.add_argument("--database", type=Path, required=True)
+    p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
+    p.add_argument("--no-priors", action="store_true",
+                   help="ignore the database's pose priors in bundle adjustment")
+    p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
+    p.set_defaults(func=_map)
+
+
+def _reconstruct(args: argparse.Namespace) -> int:
+    from . import reconstruct
+
+    rec = reconstruct.main(
+        args.images, args.output, features=args.features, pairs=args.pairs,
+        num_neighbors=args.num_neighbors, max_keypoints=args.max_keypoints,
+        resize_max=args.resize_max, device=args.device, use_priors=not args.no_priors,
+        verbose=args.verbose, overwrite=args.overwrite, camera_mode=args.camera_mode,
+        gps_std=tuple(args.gps_std))
+    if rec is None:
+        print("drkf-sfm reconstruct: no model could be built; see report.json")
+        return 1
+    print(f"{rec.num_reg_images()} images registered, {rec.num_points3D()} points -> "
+          f"{args.output / 'sparse' / '0'}")
+    return 0
+
+
+def _import(args: argparse.Namespace) -> int:
+    from . import database
+
+    database.import_features(args.images, args.database, args.features, args.matches,
+                             args.pairs, camera_mode=args.camera_mode,
+                             gps_std=None if args.no_priors else tuple(args.gps_std),
+                             verbose=args.verbose)
+    return 0
+
+
+def _map(args: argparse.Namespace) -> int:
+    from . import exif, reconstruct
+
+    if not args.database.is_file():
+        raise UserError(f"the database {args.database} does not exist")
+    names = reconstruct.image_names(args.images)
+    out = reconstruct.prepare_output(args.output)
+    gps = {n: exif.read_gps(args.images / n) for n in names}
+    with reconstruct.output_lock(out):
+        rec = reconstruct.map_and_register(args.database, args.images, out, gps,
+                                           use_priors=not args.no_priors,
+                                           verbose=args.verbose)
+    if rec is None:
+        print("drkf-sfm map: no model could be built")
+        return 1
+    print(f"{rec.num_reg_images()} images registered, {rec.num_points3D()} points -> "
+          f"{out / 'sparse' / '0'}")
+    return 0

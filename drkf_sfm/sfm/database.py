@@ -1,0 +1,214 @@
+"""The COLMAP import: features.h5 + matches.h5 (ours or hloc's) -> a verified COLMAP database.
+
+Cameras get their focal prior from EXIF (rescaled for resized photos, see ``exif``), images
+get their keypoints shifted into COLMAP's pixel convention, matches are geometrically
+verified by pycolmap, and each image with GPS gets a position prior in the local ENU frame of
+``georef`` with a stated covariance.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from ..errors import UserError
+from ..features import h5io
+from ..matching.pairs import read_pairs
+from . import exif, georef
+
+logger = logging.getLogger(__name__)
+
+CAMERA_MODES = ("per-camera", "single", "per-image")
+
+# Default GPS standard deviations (metres). Consumer drone GPS is good to a few metres
+# horizontally, but caliterra's camera centres sit ~12 m (median) from EXIF after any
+# similarity fit, and its EXIF altitude climbs ~100 m through the flight: the vertical prior
+# must be much weaker than the horizontal one so that it fixes the gauge without bending the
+# model. The mapper uses a robust (Cauchy) loss on top, so outliers beyond ~3 sigma fade out.
+DEFAULT_GPS_STD = (5.0, 20.0)
+
+# hloc's convention puts the top-left pixel centre at (0, 0); COLMAP's at (0.5, 0.5).
+PIXEL_SHIFT = 0.5
+
+
+def set_colmap_verbosity(verbose: bool) -> None:
+    """COLMAP's glog: INFO when verbose, errors only otherwise; never write hidden log files."""
+    pycolmap.logging.logtostderr = True
+    pycolmap.logging.minloglevel = 0 if verbose else 2
+
+
+def _group_cameras(priors: Mapping[str, exif.CameraPrior], camera_mode: str
+                   ) -> dict[str, int]:
+    """Image name -> camera group index (0-based), in name order."""
+    groups: dict[object, int] = {}
+    out = {}
+    for name in sorted(priors):
+        p = priors[name]
+        if camera_mode == "single":
+            key: object = 0
+        elif camera_mode == "per-image":
+            key = name
+        else:
+            # Same body and size; the focal is part of the key so that a zoom change between
+            # photos does not force two different lenses into one set of intrinsics.
+            key = (*p.key, round(p.focal))
+        out[name] = groups.setdefault(key, len(groups))
+    return out
+
+
+def import_features(image_dir: str | Path, database_path: str | Path,
+                    feature_path: str | Path, match_path: str | Path,
+                    pairs_path: str | Path, camera_mode: str = "per-camera",
+                    gps_std: tuple[float, float] | None = DEFAULT_GPS_STD,
+                    camera_model: str = "SIMPLE_RADIAL",
+                    gps: Mapping[str, georef.LLA | None] | None = None,
+                    min_match_score: float | None = None,
+                    num_threads: int = 2, verbose: bool = False) -> Path:
+    """Build a new COLMAP database from feature/match files and verify the matches.
+
+    Args:
+        image_dir: folder of the photos (for EXIF and image sizes).
+        database_path: the database to create; an existing file is replaced.
+        feature_path, match_path: features.h5 / matches.h5, ours or hloc's.
+        pairs_path: the pairs to import (one ``name1 name2`` per line).
+        camera_mode: ``per-camera`` (one camera per make/model/size/focal), ``single``
+            or ``per-image``.
+        gps_std: (horizontal, vertical) GPS standard deviation in metres for the pose
+            priors; None writes no priors.
+        gps: GPS (lat, lon, alt) per image name; read from EXIF when None.
+        min_match_score: drop matches whose score is not above this.
+    Returns:
+        ``database_path``.
+    """
+    if camera_mode not in CAMERA_MODES:
+        raise UserError(f"camera mode must be one of {', '.join(CAMERA_MODES)}, "
+                        f"not {camera_mode!r}")
+    image_dir, database_path = Path(image_dir), Path(database_path)
+    for p in (feature_path, match_path, pairs_path):
+        if not Path(p).is_file():
+            raise UserError(f"{p} does not exist")
+    set_colmap_verbosity(verbose)
+    names = sorted(h5io.list_names(feature_path))
+    missing = [n for n in names if not (image_dir / n).is_file()]
+    if missing:
+        raise UserError(f"{len(missing)} images of {feature_path} are not in {image_dir} "
+                        f"(e.g. {missing[0]})")
+    if not names:
+        raise UserError(f"{feature_path} holds no features")
+
+    priors = {n: exif.camera_prior(image_dir / n, camera_model) for n in names}
+    group = _group_cameras(priors, camera_mode)
+    if gps is None:
+        gps = {n: exif.read_gps(image_dir / n) for n in names}
+    origin = georef.enu_origin({n: gps.get(n) for n in names})
+    gps_enu = georef.to_enu({n: gps.get(n) for n in names}, origin) if origin else {}
+
+    database_path.parent.mkdir(parents=True, exist_ok=True)
+    database_path.unlink(missing_ok=True)
+    ids: dict[str, int] = {}
+    with pycolmap.Database.open(str(database_path)) as db, pycolmap.DatabaseTransaction(db):
+        cameras: dict[int, pycolmap.Camera] = {}
+        rigs: dict[int, int] = {}
+        for name in names:
+            g = group[name]
+            if g not in cameras:
+                members = [priors[n].focal for n in names if group[n] == g]
+                p = priors[name]
+                cam = pycolmap.Camera.create_from_model_name(
+                    0, camera_model, float(np.median(members)), p.width, p.height)
+                cam.has_prior_focal_length = p.has_prior_focal
+                cam.camera_id = db.write_camera(cam)
+                cameras[g] = cam
+                rig = pycolmap.Rig()
+                rig.add_ref_sensor(cam.sensor_id)
+                rigs[g] = db.write_rig(rig)
+            cam = cameras[g]
+            if (priors[name].width, priors[name].height) != (cam.width, cam.height):
+                raise UserError(f"camera mode {camera_mode!r} puts {name} "
+                                f"({priors[name].width}x{priors[name].height}) with photos "
+                                f"of another size; use --camera-mode per-camera")
+            image_id = db.write_image(pycolmap.Image(name=name, camera_id=cam.camera_id))
+            ids[name] = image_id
+            frame = pycolmap.Frame(rig_id=rigs[g])
+            frame.add_data_id(pycolmap.data_t(cam.sensor_id, image_id))
+            db.write_frame(frame)
+
+            kp = h5io.read_features(feature_path, name)["keypoints"]
+            db.write_keypoints(image_id, np.ascontiguousarray(kp[:, :2], np.float32)
+                               + np.float32(PIXEL_SHIFT))
+
+            if gps_std is not None and name in gps_enu:
+                h, v = gps_std
+                db.write_pose_prior(pycolmap.PosePrior(
+                    corr_data_id=pycolmap.data_t(cam.sensor_id, image_id),
+                    position=gps_enu[name],
+                    position_covariance=np.diag([h * h, h * h, v * v]),
+                    coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))
+
+        pairs = _unique_pairs(read_pairs(pairs_path), set(names))
+        skipped: Counter[str] = Counter()
+        for a, b in tqdm(pairs, desc="import matches", disable=not pairs, leave=False):
+            try:
+                m, scores = h5io.read_matches(match_path, a, b)
+            except KeyError:
+                skipped["not in matches file"] += 1
+                continue
+            m = np.asarray(m, dtype=np.int64).reshape(-1, 2)
+            if min_match_score is not None:
+                m = m[np.asarray(scores) > min_match_score]
+            m = m[(m >= 0).all(axis=1)]
+            if len(m) == 0:
+                skipped["no matches"] += 1
+                continue
+            db.write_matches(ids[a], ids[b], m.astype(np.uint32))
+        if skipped:
+            logger.info("Import: skipped pairs: %s",
+                        ", ".join(f"{n} {why}" for why, n in skipped.items()))
+        num_matched = db.num_matched_image_pairs()
+        logger.info("Import: %d images, %d cameras, %d matched pairs, %d pose priors",
+                    len(names), len(cameras), num_matched, db.num_pose_priors())
+
+    if num_matched:
+        verify(database_path, num_threads=num_threads)
+    return database_path
+
+
+def _unique_pairs(pairs: Sequence[tuple[str, str]], names: set[str]) -> list[tuple[str, str]]:
+    """Drop self pairs, reversed duplicates and pairs naming images without features."""
+    seen, out, unknown = set(), [], 0
+    for a, b in pairs:
+        if a == b:
+            continue
+        if a not in names or b not in names:
+            unknown += 1
+            continue
+        key = (a, b) if a < b else (b, a)
+        if key not in seen:
+            seen.add(key)
+            out.append((a, b))
+    if unknown:
+        logger.warning("Import: %d pairs name images that have no features; skipped.", unknown)
+    return out
+
+
+def verify(database_path: str | Path, num_threads: int = 2, random_seed: int = 0) -> None:
+    """Geometric verification (pycolmap's RANSAC for F/E/H) of every matched pair."""
+    tvg = pycolmap.TwoViewGeometryOptions()
+    tvg.ransac.random_seed = random_seed
+    tvg.ransac.max_num_trials = 20000   # as hloc: learned matches have lower inlier ratios
+    tvg.ransac.min_inlier_ratio = 0.1
+    pycolmap.geometric_verification(
+        str(database_path),
+        verifier_options=pycolmap.GeometricVerifierOptions(num_threads=num_threads),
+        pairing_options=pycolmap.ExistingMatchedPairingOptions(),
+        two_view_geometry_options=tvg)
+    with pycolmap.Database.open(str(database_path)) as db:
+        logger.info("Verification: %d of %d pairs verified, %d inlier matches",
+                    db.num_verified_image_pairs(), db.num_matched_image_pairs(),
+                    db.num_inlier_matches())

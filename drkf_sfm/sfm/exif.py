@@ -1,0 +1,239 @@
+"""Camera priors from EXIF: focal length (rescaled for resized photos) and GPS.
+
+pycolmap reads the focal prior itself (``infer_camera_from_image``), but it trusts the
+FocalPlane resolution tags, which go stale when a photo is downscaled without rewriting
+them (the prior then comes out several times too large). We compare the pixel size the
+EXIF claims with the file's own size and rescale. Raw tags come from a small standard-library
+JPEG/TIFF reader so that Pillow need not be a dependency.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pycolmap
+
+logger = logging.getLogger(__name__)
+
+# COLMAP's own fallback when nothing in EXIF gives a focal length.
+DEFAULT_FOCAL_FACTOR = 1.2
+
+# TIFF tag ids we read (IFD0 / Exif sub-IFD / GPS sub-IFD).
+_TAGS = {
+    0x010F: "Make", 0x0110: "Model", 0x0112: "Orientation",
+    0x0100: "ImageWidth", 0x0101: "ImageLength",
+    0x8769: "ExifIFD", 0x8825: "GPSIFD",
+    0x920A: "FocalLength", 0xA405: "FocalLengthIn35mmFilm",
+    0xA20E: "FocalPlaneXResolution", 0xA20F: "FocalPlaneYResolution",
+    0xA210: "FocalPlaneResolutionUnit",
+    0xA002: "PixelXDimension", 0xA003: "PixelYDimension",
+}
+_GPS_TAGS = {
+    0x0001: "GPSLatitudeRef", 0x0002: "GPSLatitude", 0x0003: "GPSLongitudeRef",
+    0x0004: "GPSLongitude", 0x0005: "GPSAltitudeRef", 0x0006: "GPSAltitude",
+}
+# TIFF type -> (struct code, size in bytes)
+_TYPES = {1: ("B", 1), 2: ("s", 1), 3: ("H", 2), 4: ("I", 4), 5: ("II", 8), 6: ("b", 1),
+          7: ("B", 1), 8: ("h", 2), 9: ("i", 4), 10: ("ii", 8), 11: ("f", 4), 12: ("d", 8)}
+
+
+def _read_ifd(tiff: bytes, offset: int, endian: str, names: dict[int, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if offset + 2 > len(tiff):
+        return out
+    (count,) = struct.unpack_from(endian + "H", tiff, offset)
+    for k in range(count):
+        entry = offset + 2 + 12 * k
+        if entry + 12 > len(tiff):
+            break
+        tag, typ, n = struct.unpack_from(endian + "HHI", tiff, entry)
+        if tag not in names or typ not in _TYPES:
+            continue
+        code, size = _TYPES[typ]
+        total = size * n
+        pos = entry + 8 if total <= 4 else struct.unpack_from(endian + "I", tiff, entry + 8)[0]
+        if pos + total > len(tiff):
+            continue
+        if typ == 2:
+            value: Any = tiff[pos:pos + n].split(b"\0", 1)[0].decode("latin-1").strip()
+        elif typ in (5, 10):
+            raw = struct.unpack_from(endian + code[0] * (2 * n), tiff, pos)
+            value = [a / b if b else float("nan") for a, b in zip(raw[::2], raw[1::2])]
+        else:
+            value = list(struct.unpack_from(endian + code * n, tiff, pos))
+        if isinstance(value, list) and len(value) == 1:
+            value = value[0]
+        out[names[tag]] = value
+    return out
+
+
+def _parse_tiff(tiff: bytes) -> dict[str, Any]:
+    endian = {b"II": "<", b"MM": ">"}.get(tiff[:2])
+    if endian is None:
+        return {}
+    (ifd0,) = struct.unpack_from(endian + "I", tiff, 4)
+    tags = _read_ifd(tiff, ifd0, endian, _TAGS)
+    for key, names in (("ExifIFD", _TAGS), ("GPSIFD", _GPS_TAGS)):
+        if isinstance(tags.get(key), int):
+            tags.update(_read_ifd(tiff, tags.pop(key), endian, names))
+    return tags
+
+
+def read_exif(path: str | Path) -> dict[str, Any]:
+    """Raw EXIF tags of a JPEG or TIFF file as ``{name: value}``; ``{}`` if there are none.
+
+    Only the tags this package needs are decoded (make/model, focal, pixel dimensions, GPS).
+    """
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+            if head[:2] in (b"II", b"MM"):  # TIFF: the whole file is the TIFF structure
+                return _parse_tiff(head + f.read())
+            if head[:2] != b"\xff\xd8":
+                return {}
+            f.seek(2)
+            while True:
+                marker = f.read(2)
+                if len(marker) < 2 or marker[0] != 0xFF or marker[1] in (0xD9, 0xDA):
+                    return {}  # image data reached without an APP1 Exif segment
+                (length,) = struct.unpack(">H", f.read(2))
+                data = f.read(length - 2)
+                if marker[1] == 0xE1 and data.startswith(b"Exif\0\0"):
+                    return _parse_tiff(data[6:])
+    except (OSError, struct.error, ValueError):
+        logger.debug("Could not parse EXIF of %s", path, exc_info=True)
+    return {}
+
+
+def _dms(value: Any) -> float | None:
+    if isinstance(value, list) and len(value) == 3:
+        d, m, s = value
+        return d + m / 60.0 + s / 3600.0
+    if isinstance(value, float):
+        return value
+    return None
+
+
+def gps_from_tags(tags: dict[str, Any]) -> tuple[float, float, float] | None:
+    """(lat deg, lon deg, alt m) from parsed tags; None if missing, NaN or exactly (0, 0).
+
+    A missing altitude becomes 0 (it only enters with the weak vertical prior).
+    """
+    lat, lon = _dms(tags.get("GPSLatitude")), _dms(tags.get("GPSLongitude"))
+    if lat is None or lon is None or not (math.isfinite(lat) and math.isfinite(lon)):
+        return None
+    if lat == 0.0 and lon == 0.0:  # cameras without a fix write zeros
+        return None
+    if str(tags.get("GPSLatitudeRef", "N")).upper().startswith("S"):
+        lat = -lat
+    if str(tags.get("GPSLongitudeRef", "E")).upper().startswith("W"):
+        lon = -lon
+    alt = tags.get("GPSAltitude", 0.0)
+    alt = float(alt) if isinstance(alt, (int, float)) and math.isfinite(alt) else 0.0
+    ref = tags.get("GPSAltitudeRef", 0)
+    if (ref[0] if isinstance(ref, list) and ref else ref) == 1:  # below sea level
+        alt = -alt
+    return (lat, lon, alt)
+
+
+def read_gps(path: str | Path) -> tuple[float, float, float] | None:
+    """GPS (lat, lon, alt) of one image, or None when it has no usable fix."""
+    return gps_from_tags(read_exif(path))
+
+
+def exif_pixel_size(tags: dict[str, Any]) -> tuple[int, int] | None:
+    """The (width, height) the EXIF says the photo had when the tags were written."""
+    for wk, hk in (("PixelXDimension", "PixelYDimension"), ("ImageWidth", "ImageLength")):
+        w, h = tags.get(wk), tags.get(hk)
+        if isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0:
+            return w, h
+    return None
+
+
+def rescale_focal(focal_px: float, exif_size: tuple[int, int] | None,
+                  file_size: tuple[int, int]) -> float:
+    """Rescale a focal length in pixels computed from stale EXIF to the file's pixel size.
+
+    ``exif_size`` and ``file_size`` are (width, height). Orientation is allowed to differ
+    (a rotated export swaps them); sizes that are not a uniform resize are left alone.
+    """
+    if not exif_size:
+        return focal_px
+    ew, eh = exif_size
+    fw, fh = file_size
+    if (ew < eh) != (fw < fh):
+        ew, eh = eh, ew
+    sx, sy = fw / ew, fh / eh
+    if abs(sx - sy) > 0.02 * max(sx, sy) or abs(sx - 1.0) < 1e-3:
+        return focal_px  # not a plain resize (crop?) or not resized at all
+    return focal_px * 0.5 * (sx + sy)
+
+
+def _focal_from_tags(tags: dict[str, Any], width: int, height: int) -> float | None:
+    """Focal in pixels of the photo *as the EXIF describes it*, COLMAP's lookup order."""
+    longest = max(width, height)
+    f35 = tags.get("FocalLengthIn35mmFilm")
+    if isinstance(f35, (int, float)) and f35 > 0:
+        return float(f35) / 35.0 * longest  # 35 mm film: 36 mm long side, COLMAP uses 35
+    fmm, res = tags.get("FocalLength"), tags.get("FocalPlaneXResolution")
+    unit = tags.get("FocalPlaneResolutionUnit", 2)
+    mm_per_unit = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}.get(unit)
+    if (isinstance(fmm, (int, float)) and isinstance(res, (int, float)) and mm_per_unit
+            and fmm > 0 and res > 0 and math.isfinite(fmm * res)):
+        return float(fmm) * float(res) / mm_per_unit
+    return None
+
+
+@dataclass
+class CameraPrior:
+    """What EXIF tells about one photo's camera."""
+
+    width: int
+    height: int
+    focal: float
+    has_prior_focal: bool   # False: the 1.2*max(w, h) fallback
+    make: str
+    model: str
+    rescaled: bool          # True: the EXIF focal was rescaled for a resized photo
+
+    @property
+    def key(self) -> tuple[str, str, int, int]:
+        """Photos sharing this key share one camera in ``camera_mode='per-camera'``."""
+        return (self.make, self.model, self.width, self.height)
+
+
+def camera_prior(path: str | Path, camera_model: str = "SIMPLE_RADIAL") -> CameraPrior:
+    """Focal prior and size of one photo, rescaling stale EXIF focal for resized files.
+
+    pycolmap infers the camera (file size + EXIF focal, its sensor database as a fallback);
+    when the EXIF pixel dimensions differ from the file's, the FocalPlane tags describe the
+    original sensor readout, so the pixel focal is rescaled. Focal-in-35mm is size-independent
+    in pycolmap's formula (it uses the file size), so only the FocalPlane route needs it.
+    """
+    opts = pycolmap.ImageReaderOptions(camera_model=camera_model)
+    cam = pycolmap.infer_camera_from_image(str(path), opts)
+    width, height = int(cam.width), int(cam.height)
+    tags = read_exif(path)
+    make, model = str(tags.get("Make", "")), str(tags.get("Model", ""))
+    focal = float(cam.mean_focal_length())
+    has_prior = bool(cam.has_prior_focal_length)
+    rescaled = False
+    if has_prior:
+        uses_f35 = isinstance(tags.get("FocalLengthIn35mmFilm"), (int, float)) \
+            and tags["FocalLengthIn35mmFilm"] > 0
+        from_tags = _focal_from_tags(tags, width, height)
+        # Only rescale when pycolmap's number is the FocalPlane one (not its sensor DB guess).
+        if not uses_f35 and from_tags and abs(from_tags - focal) < 1e-3 * focal:
+            new = rescale_focal(focal, exif_pixel_size(tags), (width, height))
+            rescaled = abs(new - focal) > 1e-6 * focal
+            focal = new
+    else:
+        focal = DEFAULT_FOCAL_FACTOR * max(width, height)
+        logger.warning("%s: no focal length in EXIF; using %.0f px (1.2 x max side), "
+                       "bundle adjustment will refine it.", Path(path).name, focal)
+    return CameraPrior(width, height, focal, has_prior, make, model, rescaled)

@@ -1,0 +1,81 @@
+"""Incremental mapping with pycolmap: database -> the largest model in ``OUT/sparse/0``."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+
+import pycolmap
+
+from .database import set_colmap_verbosity
+
+logger = logging.getLogger(__name__)
+
+MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin")
+
+
+def is_complete(model_dir: str | Path) -> bool:
+    """True if ``model_dir`` holds a binary model that pycolmap can read (with >= 1 image)."""
+    model_dir = Path(model_dir)
+    if not all((model_dir / f).is_file() for f in MODEL_FILES):
+        return False
+    try:
+        return pycolmap.Reconstruction(str(model_dir)).num_reg_images() > 0
+    except (ValueError, RuntimeError):
+        return False
+
+
+def database_has_priors(database_path: str | Path) -> bool:
+    with pycolmap.Database.open(str(database_path)) as db:
+        return db.num_pose_priors() > 0
+
+
+def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str | Path,
+                use_priors: bool = True, random_seed: int = 0, num_threads: int = 2,
+                verbose: bool = False) -> pycolmap.Reconstruction | None:
+    """Incremental mapping; writes the largest model to ``model_dir`` and returns it.
+
+    With ``use_priors`` (and priors in the database) bundle adjustment adds the GPS position
+    priors with a robust loss, and the model comes out in their (ENU) frame. Returns None
+    when nothing could be reconstructed. Other models are left in ``model_dir/../models``.
+    """
+    set_colmap_verbosity(verbose)
+    model_dir = Path(model_dir)
+    work = model_dir.parent / "models"
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    use_priors = use_priors and database_has_priors(database_path)
+    options = pycolmap.IncrementalPipelineOptions(
+        num_threads=num_threads, random_seed=random_seed,
+        use_prior_position=use_priors,
+        use_robust_loss_on_prior_position=use_priors)
+    models = pycolmap.incremental_mapping(str(database_path), str(image_dir), str(work),
+                                          options=options)
+    if not models:
+        logger.warning("Mapping: no model could be built (too few verified matches?).")
+        return None
+    best = max(models, key=lambda k: (models[k].num_reg_images(), models[k].num_points3D()))
+    rec = models[best]
+    if len(models) > 1:
+        logger.warning("Mapping: the images split into %d models; keeping the largest "
+                       "(%d images); the others are in %s.", len(models),
+                       rec.num_reg_images(), work)
+    write_model(rec, model_dir)
+    if len(models) == 1:
+        shutil.rmtree(work, ignore_errors=True)
+    logger.info("Mapping: %d images registered, %d points, %.2f px mean reprojection error%s",
+                rec.num_reg_images(), rec.num_points3D(),
+                rec.compute_mean_reprojection_error(), " (GPS priors)" if use_priors else "")
+    return rec
+
+
+def write_model(rec: pycolmap.Reconstruction, model_dir: str | Path) -> None:
+    """Write a binary model so that a crash midway cannot leave a 'complete' looking folder."""
+    model_dir = Path(model_dir)
+    tmp = model_dir.with_name(model_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    rec.write(str(tmp))
+    shutil.rmtree(model_dir, ignore_errors=True)
+    tmp.rename(model_dir)
