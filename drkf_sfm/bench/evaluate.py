@@ -1,0 +1,242 @@
+"""The homography benchmark stage: extract, match with mutual NN, score MMA, write results.
+
+``evaluate(dataset_spec, splits, methods, output)`` is the one public entry; the CLI
+(``drkf-sfm eval-homography``) and ``pipelines/bench_homography.py`` are thin calls into it.
+Every method sees the same grayscale uint8 images, the same keypoint budget and the same
+matcher (``drkf_sfm.matching.match.mutual_nn``), so differences come from the features alone.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Callable, Iterable, Mapping, Sequence as Seq
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..errors import UserError
+from .homography import SPLITS, AerialConfig, Sequence, load_split, parse_dataset
+from .metrics import THRESHOLDS, MMAAccumulator, PairResult, match_errors, pair_accuracy
+
+log = logging.getLogger(__name__)
+
+Extractor = Callable[[np.ndarray], dict]
+Matcher = Callable[[torch.Tensor, torch.Tensor], tuple]
+MethodSpec = str | tuple[str, Extractor]
+
+
+def parse_splits(splits: str | Iterable[str]) -> list[str]:
+    """``both`` / ``standard`` / ``rotated`` / a list of those -> list of split names."""
+    if isinstance(splits, str):
+        splits = [s.strip() for s in splits.split(",") if s.strip()]
+    out: list[str] = []
+    for s in splits:
+        for name in (SPLITS if s == "both" else (s,)):
+            if name not in SPLITS:
+                raise UserError(f"unknown split {name!r}; choose from standard, rotated, both")
+            if name not in out:
+                out.append(name)
+    if not out:
+        raise UserError("no split given")
+    return out
+
+
+def default_matcher() -> Matcher:
+    """The project's mutual nearest-neighbour matcher (the same one for every method)."""
+    try:
+        from ..matching.match import mutual_nn
+    except ImportError as e:
+        raise UserError(f"drkf_sfm.matching.match.mutual_nn is not available ({e})") from e
+    return mutual_nn
+
+
+def resolve_methods(methods: Iterable[MethodSpec] | Mapping[str, Extractor], max_keypoints: int,
+                    device: str) -> tuple[list[tuple[str, Extractor]], dict[str, str]]:
+    """Named extractors (via ``get_extractor``) or ready (name, callable) pairs; optional peers
+    that are not installed, and confs whose weights are not shipped, are skipped with a notice."""
+    if isinstance(methods, Mapping):
+        methods = list(methods.items())
+    elif isinstance(methods, str):
+        methods = [m.strip() for m in methods.split(",") if m.strip()]
+    resolved, skipped = [], {}
+    for m in methods:
+        if not isinstance(m, str):
+            resolved.append((m[0], m[1]))
+            continue
+        from ..features import extractors  # imported here: a bench run with only callables needs no torch models
+
+        try:
+            resolved.append((m, extractors.get_extractor(m, max_keypoints=max_keypoints, device=device)))
+        except extractors.ExtractorUnavailable as e:
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            print(f"skipping {m}: {msg}")
+            skipped[m] = msg
+    if not resolved:
+        raise UserError("no method to evaluate" + (f" (skipped: {', '.join(skipped)})" if skipped else ""))
+    return resolved, skipped
+
+
+def _as_features(out: dict) -> dict:
+    kp = np.asarray(out["keypoints"], dtype=np.float32).reshape(-1, 2)
+    desc = np.asarray(out["descriptors"], dtype=np.float32)
+    desc = desc.reshape(len(kp), -1) if len(kp) else desc.reshape(0, desc.shape[-1] if desc.ndim == 2 else 1)
+    return {"keypoints": kp, "descriptors": desc}
+
+
+def match_pair(f0: dict, f1: dict, matcher: Matcher) -> np.ndarray:
+    """Mutual-NN ``matches0`` (N0,) int64 with -1 for unmatched; no matches when a side is empty."""
+    n0, n1 = len(f0["keypoints"]), len(f1["keypoints"])
+    if n0 == 0 or n1 == 0:
+        return np.full(n0, -1, dtype=np.int64)
+    m0, _ = matcher(torch.from_numpy(f0["descriptors"]), torch.from_numpy(f1["descriptors"]))
+    m0 = m0.cpu().numpy() if isinstance(m0, torch.Tensor) else np.asarray(m0)
+    return m0.astype(np.int64).reshape(-1)
+
+
+def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
+             methods: Iterable[MethodSpec] | Mapping[str, Extractor] = ("sift",),
+             output: str | Path = "outputs/bench_homography", max_keypoints: int = 4096,
+             max_images: int | None = None, seed: int = 0, work_size: int = 800,
+             cache_dir: str | Path | None = None, device: str = "auto",
+             matcher: Matcher | None = None, thresholds: Seq[int] = THRESHOLDS,
+             progress: bool = True, plot: bool = True) -> dict:
+    """Run the homography benchmark; writes ``results.json`` (and ``mma.png``) under ``output``.
+
+    Args:
+        dataset_spec: ``aerial[:DIR]`` or ``hpatches:DIR``.
+        splits: ``standard``, ``rotated``, ``both`` or a list.
+        methods: extractor names for ``get_extractor``, or (name, callable) pairs whose callable
+            maps a gray uint8 (H, W) image to numpy ``keypoints`` (N, 2) and ``descriptors`` (N, D).
+        max_images: aerial source images / HPatches sequences to use (first N, sorted); None = all.
+        work_size: long side (px) of the aerial reference images; HPatches stays native.
+        cache_dir: where generated aerial views live; default ``<output>/cache``.
+    Returns:
+        The dict written to ``results.json``.
+    """
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    kind, _ = parse_dataset(dataset_spec)
+    split_names = parse_splits(splits)
+    thresholds = tuple(int(t) for t in thresholds)
+    cfg = AerialConfig(work_size=work_size)
+    cache_dir = Path(cache_dir) if cache_dir else output / "cache"
+    matcher = matcher or default_matcher()
+
+    datasets: dict[str, list[Sequence]] = {}
+    split_info: dict[str, dict] = {}
+    for split in split_names:
+        sequences, manifest = load_split(dataset_spec, split, cache_dir, seed, max_images, cfg)
+        if kind == "hpatches" and split == "rotated":
+            mpath = output / "rotated_manifest.json"
+            mpath.write_text(json.dumps(manifest, indent=1))
+        else:
+            mpath = Path(manifest["cache_dir"]) / "manifest.json" if kind == "aerial" else None
+        datasets[split] = sequences
+        split_info[split] = {
+            "n_sequences": len(sequences), "n_pairs": sum(s.n_pairs for s in sequences),
+            "manifest": str(mpath) if mpath else None,
+            "settings": {"seed": seed, "rotation": "uniform [0, 360) deg, expanded canvas" if split == "rotated"
+                         else ("within +-%g deg" % cfg.standard_max_angle if kind == "aerial" else "none"),
+                         **({"work_size": work_size, "generator": cfg.to_dict()} if kind == "aerial" else
+                            {"resolution": "native", "excluded": manifest.get("excluded", [])})},
+            "methods": {},
+        }
+    # images used by several pairs (the references, shared by both splits) are extracted once
+    uses = Counter(v.key for seqs in datasets.values() for s in seqs for v in [s.reference] * s.n_pairs + s.targets)
+
+    resolved, skipped = resolve_methods(methods, max_keypoints, device)
+    results = {
+        "dataset": dataset_spec, "kind": kind, "splits": split_info, "skipped": skipped,
+        "settings": {"max_keypoints": max_keypoints, "max_images": max_images, "seed": seed,
+                     "thresholds": list(thresholds), "matcher": "mutual_nn (drkf_sfm.matching.match)",
+                     "image": "grayscale uint8", "work_size": work_size if kind == "aerial" else None,
+                     "torch_threads": torch.get_num_threads(), "machine": platform.machine()},
+    }
+    total_pairs = sum(info["n_pairs"] for info in split_info.values())
+    for name, extractor in resolved:
+        cache: dict[str, dict] = {}
+        times: list[float] = []
+
+        def features(key: str, load: Callable[[], np.ndarray]) -> dict:
+            if key in cache:
+                return cache[key]
+            img = load()
+            t0 = time.perf_counter()
+            f = _as_features(extractor(img))
+            times.append(time.perf_counter() - t0)
+            if uses[key] > 1:
+                cache[key] = f
+            return f
+
+        bar = tqdm(total=total_pairs, desc=f"{name:>14s}", unit="pair", disable=not progress, leave=True)
+        for split, sequences in datasets.items():
+            acc = MMAAccumulator(thresholds)
+            times.clear()  # per split; references cached from an earlier split cost nothing here
+            for seq in sequences:
+                f0 = features(seq.reference.key, seq.reference.load)
+                for k, view in enumerate(seq.targets):
+                    holder = {}
+
+                    def load_target(k=k) -> np.ndarray:
+                        holder["img"], holder["H"] = seq.target(k)
+                        return holder["img"]
+
+                    f1 = features(view.key, load_target)
+                    H = holder["H"] if "H" in holder else seq.target(k)[1]
+                    m0 = match_pair(f0, f1, matcher)
+                    errors = match_errors(f0["keypoints"], f1["keypoints"], m0, H)
+                    acc.add(PairResult(seq.name, str(k + 2), seq.group, pair_accuracy(errors, thresholds),
+                                       (len(f0["keypoints"]), len(f1["keypoints"])), int((m0 >= 0).sum())),
+                            keys=(seq.reference.key, view.key))
+                    bar.update(1)
+            entry = acc.summary()
+            entry["time_per_image_s"] = round(float(np.mean(times)), 4) if times else None
+            groups = acc.summary_by_group()
+            if groups:
+                entry["groups"] = groups
+            split_info[split]["methods"][name] = entry
+            (output / f"pairs-{split}-{name}.json").write_text(json.dumps([p.to_dict() for p in acc.pairs]))
+        bar.close()
+        # written after every method, so a long run that is stopped keeps what it finished
+        _write_json(output / "results.json", results)
+    if plot:
+        from .plots import plot_mma
+        plot_mma(results, output / "mma.png")
+    return results
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    tmp.replace(path)
+
+
+def markdown_table(results: dict, at: Seq[int] = (1, 3, 5, 10)) -> str:
+    """A markdown table of MMA@``at`` per split and method, with mean keypoints and matches."""
+    splits = list(results["splits"])
+    methods = list(dict.fromkeys(m for s in splits for m in results["splits"][s]["methods"]))
+    head = ["method"]
+    for s in splits:
+        head += [f"{s} MMA@{'/'.join(map(str, at))}", f"{s} #kp", f"{s} #matches"]
+    head.append("s/img")
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in methods:
+        cells, times = [m], []
+        for s in splits:
+            e = results["splits"][s]["methods"].get(m)
+            if e is None:
+                cells += ["n/a"] * 3
+                continue
+            cells += ["/".join(f"{e['mma'][str(t)]:.2f}" for t in at), f"{e['mean_keypoints']:.0f}",
+                      f"{e['mean_matches']:.0f}"]
+            if e.get("time_per_image_s") is not None:
+                times.append(e["time_per_image_s"])
+        cells.append(f"{np.mean(times):.2f}" if times else "n/a")
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows)

@@ -1,0 +1,424 @@
+"""Homography benchmark datasets: HPatches (standard and rotated) and the generated ``aerial`` set.
+
+A dataset is a list of ``Sequence``s: one reference image and target views, each with the
+ground-truth homography that maps reference pixels to target pixels. Pixel coordinates put the
+centre of the top-left pixel at (0, 0), the convention of OpenCV's warps and of the extractors.
+Images are loaded lazily (``View.load``) so a full HPatches run never holds all images at once.
+
+Dataset specs (``parse_dataset``): ``hpatches:DIR`` and ``aerial[:DIR]``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from ..errors import UserError
+
+log = logging.getLogger(__name__)
+
+SPLITS = ("standard", "rotated")
+N_TARGETS = 5
+
+# D2-Net's hpatches_sequences/download.sh deletes these 8 high-resolution sequences, which leaves
+# 52 illumination + 56 viewpoint sequences (108, i.e. 540 pairs). Everyone citing HPatches MMA
+# (D2-Net, RoRD, DRKF) uses that 108-sequence set.
+HPATCHES_EXCLUDED = (
+    "i_contruction", "i_crownnight", "i_dc", "i_pencils", "i_whitebuilding",
+    "v_artisans", "v_astronautis", "v_talent",
+)
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".tif", ".tiff", ".bmp")
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_AERIAL_DIR = Path("../shared/datasets/caliterra/images")  # relative to the repo root
+GENERATOR_VERSION = 1  # bump when view generation changes, so stale caches are not reused
+
+
+@dataclass
+class View:
+    """An image of a sequence: a cache key unique within a run, and a loader (gray uint8 HxW)."""
+
+    key: str
+    load: Callable[[], np.ndarray]
+
+
+@dataclass
+class Sequence:
+    """A reference view and its targets; ``homographies[k]`` maps reference px to ``targets[k]`` px."""
+
+    name: str
+    group: str
+    reference: View
+    targets: list[View]
+    homographies: list[np.ndarray]
+    meta: list[dict] = field(default_factory=list)
+    # in-plane angle (deg) applied to each target on load, on an expanded canvas; None = none
+    rotations: list[float] | None = None
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self.targets)
+
+    def target(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Target ``k`` (0-based) as gray uint8 and its ground truth (3, 3) reference -> target."""
+        img = self.targets[k].load()
+        H = np.asarray(self.homographies[k], dtype=np.float64)
+        if self.rotations is not None:
+            img, R = rotate_image(img, self.rotations[k])
+            H = R @ H
+        return img, H
+
+
+def read_gray(path: str | Path) -> np.ndarray:
+    """An image file as grayscale uint8; ``UserError`` when it cannot be read."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise UserError(f"cannot read image {path}")
+    return img
+
+
+# --------------------------------------------------------------------------------------------
+# Rotation on an expanded canvas (the rotated variants)
+
+def rotation_on_canvas(width: int, height: int, angle_deg: float) -> tuple[np.ndarray, tuple[int, int]]:
+    """3x3 rotation by ``angle_deg`` (counter-clockwise as displayed) about the image centre,
+    translated onto a canvas just large enough to hold the whole rotated image.
+
+    Returns the matrix and the canvas size (width, height).
+    """
+    a = math.radians(angle_deg)
+    c, s = abs(math.cos(a)), abs(math.sin(a))
+    # round before ceil so exact multiples of 90 degrees keep the (swapped) original size
+    cw = int(math.ceil(round(width * c + height * s, 6)))
+    ch = int(math.ceil(round(width * s + height * c, 6)))
+    R = np.eye(3)
+    R[:2] = cv2.getRotationMatrix2D(((width - 1) / 2, (height - 1) / 2), angle_deg, 1.0)
+    R[0, 2] += (cw - width) / 2
+    R[1, 2] += (ch - height) / 2
+    return R, (cw, ch)
+
+
+def rotate_image(img: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """``img`` rotated on an expanded canvas (nothing cut, black fill) and the 3x3 map old->new px."""
+    R, size = rotation_on_canvas(img.shape[1], img.shape[0], angle_deg)
+    out = cv2.warpAffine(img, R[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return out, R
+
+
+def item_rng(seed: int, *names: str | int) -> np.random.Generator:
+    """A generator seeded by ``seed`` and names: the same draw for an item whatever else is run
+    (so ``--max-images`` or a missing sequence never shifts the angles of the others)."""
+    parts = [int(seed) & 0xFFFFFFFF]
+    parts += [zlib.crc32(str(n).encode()) for n in names]
+    return np.random.default_rng(parts)
+
+
+def rotated_angle(seed: int, sequence: str, target: int) -> float:
+    """The in-plane angle (degrees, uniform in [0, 360)) of one target of the rotated variant."""
+    return float(item_rng(seed, "rotated", sequence, target).uniform(0.0, 360.0))
+
+
+def rotate_sequences(sequences: list[Sequence], seed: int = 0) -> tuple[list[Sequence], dict]:
+    """The rotated (RoRD-style) variant: each target rotated in-plane by its own angle, uniform in
+    [0, 360), about its centre on an expanded canvas; ground truth composed as ``R @ H`` (done by
+    ``Sequence.target``). Returns the sequences and a manifest of the angles."""
+    out, manifest = [], {"seed": seed, "canvas": "expanded", "angles_deg": {}}
+    for seq in sequences:
+        angles = [rotated_angle(seed, seq.name, k + 2) for k in range(seq.n_pairs)]
+        manifest["angles_deg"][seq.name] = {str(k + 2): round(a, 6) for k, a in enumerate(angles)}
+        targets = [View(f"{v.key}@rot{a:.6f}", v.load) for v, a in zip(seq.targets, angles)]
+        out.append(Sequence(seq.name, seq.group, seq.reference, targets, list(seq.homographies),
+                            list(seq.meta), rotations=angles))
+    return out, manifest
+
+
+# --------------------------------------------------------------------------------------------
+# HPatches
+
+def load_hpatches(root: str | Path, exclude: tuple[str, ...] = HPATCHES_EXCLUDED) -> list[Sequence]:
+    """Sequences of a ``hpatches-sequences-release`` folder (``<seq>/1.ppm..6.ppm``, ``H_1_2..H_1_6``).
+
+    The 8 sequences D2-Net removes are skipped by default: i_contruction, i_crownnight, i_dc,
+    i_pencils, i_whitebuilding, v_artisans, v_astronautis, v_talent. Groups are ``i``
+    (illumination) and ``v`` (viewpoint), from the name prefix.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise UserError(f"HPatches folder {root} does not exist")
+    sequences = []
+    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+        if d.name in exclude:
+            continue
+        images = [_find_image(d, i) for i in range(1, 7)]
+        hfiles = [d / f"H_1_{i}" for i in range(2, 7)]
+        if any(p is None for p in images) or not all(p.exists() for p in hfiles):
+            log.warning("skipping incomplete HPatches sequence %s", d.name)
+            continue
+        hs = [np.loadtxt(p).reshape(3, 3) for p in hfiles]
+        views = [View(f"hpatches/{d.name}/{p.name}", lambda p=p: read_gray(p)) for p in images]
+        group = d.name.split("_", 1)[0] if "_" in d.name else "all"
+        sequences.append(Sequence(d.name, group, views[0], views[1:], hs))
+    if not sequences:
+        raise UserError(f"no HPatches sequences (<seq>/1.ppm..6.ppm with H_1_k) found in {root}")
+    return sequences
+
+
+def _find_image(folder: Path, index: int) -> Path | None:
+    for suffix in (".ppm",) + IMAGE_SUFFIXES:
+        p = folder / f"{index}{suffix}"
+        if p.exists():
+            return p
+    return None
+
+
+# --------------------------------------------------------------------------------------------
+# Aerial: random homographic + photometric views of real photos
+
+@dataclass(frozen=True)
+class AerialConfig:
+    """Settings of the generated aerial benchmark (all recorded in its manifest)."""
+
+    work_size: int = 800           # source resized so its long side is this many px
+    scale_range: tuple[float, float] = (0.6, 1.5)   # log-uniform
+    perspective: float = 0.1       # max |p| of the projective row, in half-diagonal units
+    shear: float = 0.15            # max |shear| (x and y)
+    aspect: float = 0.1            # max |log| anisotropy of the scale
+    standard_max_angle: float = 15.0
+    canvas_factor: float = 1.5     # canvas sides capped at this times the source long side
+    brightness: float = 25.0       # max |additive shift| (grey levels)
+    contrast: tuple[float, float] = (0.7, 1.3)
+    gamma: tuple[float, float] = (0.7, 1.4)
+    noise: float = 6.0             # max Gaussian noise sigma (grey levels)
+    blur: float = 1.2              # max Gaussian blur sigma (px); blur on half the views
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
+
+
+def resize_long_side(img: np.ndarray, long_side: int | None) -> np.ndarray:
+    """``img`` scaled (INTER_AREA) so that its long side is ``long_side``; unchanged when None/0."""
+    if not long_side:
+        return img
+    h, w = img.shape[:2]
+    s = long_side / max(h, w)
+    if abs(s - 1) < 1e-9:
+        return img
+    size = (max(1, round(w * s)), max(1, round(h * s)))
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+
+
+def sample_view_params(rng: np.random.Generator, split: str, cfg: AerialConfig) -> dict:
+    """Random geometric and photometric parameters of one target view."""
+    if split == "standard":
+        angle = rng.uniform(-cfg.standard_max_angle, cfg.standard_max_angle)
+    elif split == "rotated":
+        angle = rng.uniform(0.0, 360.0)
+    else:
+        raise ValueError(f"unknown split {split!r}")
+    lo, hi = cfg.scale_range
+    return {
+        "angle_deg": float(angle),
+        "scale": float(math.exp(rng.uniform(math.log(lo), math.log(hi)))),
+        "aspect": float(math.exp(rng.uniform(-cfg.aspect, cfg.aspect))),
+        "shear": [float(v) for v in rng.uniform(-cfg.shear, cfg.shear, 2)],
+        "perspective": [float(v) for v in rng.uniform(-cfg.perspective, cfg.perspective, 2)],
+        "brightness": float(rng.uniform(-cfg.brightness, cfg.brightness)),
+        "contrast": float(rng.uniform(*cfg.contrast)),
+        "gamma": float(math.exp(rng.uniform(math.log(cfg.gamma[0]), math.log(cfg.gamma[1])))),
+        "noise_sigma": float(rng.uniform(0.0, cfg.noise)),
+        "blur_sigma": float(rng.uniform(0.0, cfg.blur)) if rng.random() < 0.5 else 0.0,
+        "noise_seed": int(rng.integers(0, 2**31 - 1)),
+    }
+
+
+def view_homography(params: dict, width: int, height: int, cfg: AerialConfig) -> tuple[np.ndarray, tuple[int, int]]:
+    """The homography (source px -> view px) and canvas size (w, h) of a view.
+
+    Built about the image centre in units of the half-diagonal (so the perspective amount means
+    the same at any resolution): perspective, then shear/anisotropic scale, then rotation. The
+    canvas is the bounding box of the warped image, capped at ``canvas_factor`` times the
+    source's long side (centred crop) so a 1.5x-scaled, 45-degree view stays affordable.
+    """
+    c = np.array([(width - 1) / 2, (height - 1) / 2])
+    r = 0.5 * math.hypot(width, height)
+    N = np.array([[1 / r, 0, -c[0] / r], [0, 1 / r, -c[1] / r], [0, 0, 1]])
+    P = np.eye(3)
+    P[2, :2] = params["perspective"]
+    sx, sy = params["shear"]
+    A = np.array([[1, sx, 0], [sy, 1, 0], [0, 0, 1]])
+    s, q = params["scale"], params["aspect"]
+    S = np.diag([s * math.sqrt(q), s / math.sqrt(q), 1])
+    a = math.radians(params["angle_deg"])
+    # y points down, so this is counter-clockwise as displayed, like cv2.getRotationMatrix2D
+    R = np.array([[math.cos(a), math.sin(a), 0], [-math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    M = np.diag([r, r, 1]) @ R @ S @ A @ P @ N  # centred, in px units, before the canvas shift
+    corners = np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
+    hom = np.concatenate([corners, np.ones((4, 1))], 1) @ M.T
+    warped = hom[:, :2] / hom[:, 2:3]
+    lo, hi = warped.min(0), warped.max(0)
+    cap = cfg.canvas_factor * max(width, height)
+    size = np.minimum(np.ceil(hi - lo), cap).astype(int)
+    # centre the warped bounding box on the canvas (crops both sides evenly when capped)
+    shift = (size - 1) / 2 - (lo + hi) / 2
+    T = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1]])
+    H = T @ M
+    return H / H[2, 2], (int(size[0]), int(size[1]))
+
+
+def render_view(src: np.ndarray, H: np.ndarray, size: tuple[int, int], params: dict) -> np.ndarray:
+    """Warp gray ``src`` with ``H`` onto a ``size`` canvas and apply the photometric changes."""
+    # pre-blur for shrinking views so the warp does not alias (the GT is unaffected)
+    J = H[:2, :2] / H[2, 2]
+    shrink = math.sqrt(abs(np.linalg.det(J)))
+    img = src
+    if shrink < 0.95:
+        sigma = 0.5 * math.sqrt(1 / shrink**2 - 1)
+        img = cv2.GaussianBlur(src, (0, 0), sigma)
+    warped = cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    valid = cv2.warpPerspective(np.full(src.shape, 255, np.uint8), H, size, flags=cv2.INTER_NEAREST,
+                                borderMode=cv2.BORDER_CONSTANT) > 0
+    x = warped.astype(np.float32) / 255.0
+    x = np.clip(x * params["contrast"] + params["brightness"] / 255.0, 0, 1) ** params["gamma"]
+    x = x * 255.0
+    if params["blur_sigma"] > 0:
+        x = cv2.GaussianBlur(x, (0, 0), params["blur_sigma"])
+    if params["noise_sigma"] > 0:
+        noise = np.random.default_rng(params["noise_seed"]).normal(0, params["noise_sigma"], x.shape)
+        x = x + noise.astype(np.float32)
+    x[~valid] = 0  # the canvas outside the photo stays black, as in the rotated HPatches
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+def make_view(src: np.ndarray, rng: np.random.Generator, split: str,
+              cfg: AerialConfig = AerialConfig()) -> tuple[np.ndarray, np.ndarray, dict]:
+    """One random target view of gray ``src``: (image, H source->view, params incl. canvas)."""
+    params = sample_view_params(rng, split, cfg)
+    H, size = view_homography(params, src.shape[1], src.shape[0], cfg)
+    params["canvas"] = list(size)
+    return render_view(src, H, size, params), H, params
+
+
+def resolve_aerial_dir(path: str | Path | None) -> Path:
+    """The aerial source folder: ``path`` as given (absolute, or relative to the working dir),
+    or else relative to the repo root; default ``../shared/datasets/caliterra/images``."""
+    if path in (None, ""):
+        candidates = [REPO_ROOT / DEFAULT_AERIAL_DIR, Path.cwd() / DEFAULT_AERIAL_DIR]
+        # the repo may be a worktree beside the main checkout; walk up for a shared/ folder
+        candidates += [p / "shared/datasets/caliterra/images" for p in REPO_ROOT.parents]
+    else:
+        p = Path(path).expanduser()
+        candidates = [p] if p.is_absolute() else [Path.cwd() / p, REPO_ROOT / p]
+    for c in candidates:
+        if c.is_dir():
+            return c.resolve()
+    raise UserError(f"aerial source folder not found (tried {', '.join(str(c) for c in candidates[:3])})")
+
+
+def list_images(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+
+
+def aerial_cache_name(source: Path, split: str, seed: int, cfg: AerialConfig) -> str:
+    """Cache folder name that encodes the settings, so runs with other settings never collide."""
+    digest = hashlib.sha1(json.dumps([str(source), cfg.to_dict(), GENERATOR_VERSION],
+                                     sort_keys=True).encode()).hexdigest()[:8]
+    return f"aerial-{split}-w{cfg.work_size}-seed{seed}-{digest}"
+
+
+def build_aerial(source: str | Path | None, cache_dir: str | Path, split: str, seed: int = 0,
+                 max_images: int | None = None, cfg: AerialConfig = AerialConfig()) -> tuple[list[Sequence], dict]:
+    """Generate (or reuse from ``cache_dir``) the aerial split: per source image, its resized gray
+    reference ``1.png`` and five views ``2.png..6.png`` with ``H_1_k``; returns sequences and the
+    split's manifest (also written to ``<cache>/manifest.json``).
+
+    Each image folder gets ``meta.json`` last, as its completeness marker: an interrupted run
+    regenerates only the unfinished images, and a finished image is never regenerated.
+    """
+    if split not in SPLITS:
+        raise UserError(f"unknown split {split!r}; choose from {SPLITS}")
+    src_dir = resolve_aerial_dir(source)
+    files = list_images(src_dir)
+    if not files:
+        raise UserError(f"no images in {src_dir}")
+    if max_images:
+        files = files[:max_images]
+    root = Path(cache_dir) / aerial_cache_name(src_dir, split, seed, cfg)
+    root.mkdir(parents=True, exist_ok=True)
+    settings = {"source": str(src_dir), "split": split, "seed": seed, "generator_version": GENERATOR_VERSION,
+                "config": cfg.to_dict()}
+    manifest = {"settings": settings, "cache_dir": str(root), "images": {}}
+    sequences = []
+    for f in files:
+        d = root / f.stem
+        meta_path = d / "meta.json"
+        meta = json.loads(meta_path.read_text()) if meta_path.exists() else None
+        if meta is None or meta.get("settings") != settings or \
+                not all((d / f"{i}.png").exists() for i in range(1, N_TARGETS + 2)):
+            meta = _generate_image(f, d, split, seed, cfg, settings)
+        manifest["images"][f.stem] = meta
+        # the reference is the same image in both splits, so its key omits the split
+        views = [View(f"aerial/{src_dir}/{f.stem}/w{cfg.work_size}" if i == 1 else f"{root.name}/{f.stem}/{i}",
+                      lambda p=d / f"{i}.png": read_gray(p)) for i in range(1, N_TARGETS + 2)]
+        hs = [np.array(v["H"], dtype=np.float64) for v in meta["views"]]
+        sequences.append(Sequence(f.stem, "all", views[0], views[1:], hs, meta["views"]))
+    (root / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return sequences, manifest
+
+
+def _generate_image(src_path: Path, out_dir: Path, split: str, seed: int, cfg: AerialConfig,
+                    settings: dict) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "meta.json").unlink(missing_ok=True)
+    src = resize_long_side(read_gray(src_path), cfg.work_size)
+    cv2.imwrite(str(out_dir / "1.png"), src)
+    views = []
+    for k in range(2, N_TARGETS + 2):
+        img, H, params = make_view(src, item_rng(seed, "aerial", split, src_path.stem, k), split, cfg)
+        cv2.imwrite(str(out_dir / f"{k}.png"), img)
+        np.savetxt(out_dir / f"H_1_{k}", H)
+        views.append({"target": k, "H": H.tolist(), **params})
+    meta = {"settings": settings, "source_image": src_path.name, "reference_size": [src.shape[1], src.shape[0]],
+            "views": views}
+    (out_dir / "meta.json").write_text(json.dumps(meta, indent=1))
+    return meta
+
+
+# --------------------------------------------------------------------------------------------
+# Dataset specs
+
+def parse_dataset(spec: str) -> tuple[str, str | None]:
+    """``hpatches:DIR`` / ``aerial[:DIR]`` -> (kind, dir or None)."""
+    kind, _, path = spec.partition(":")
+    kind = kind.strip().lower()
+    if kind not in ("hpatches", "aerial"):
+        raise UserError(f"unknown dataset {spec!r}; use hpatches:DIR or aerial[:DIR]")
+    if kind == "hpatches" and not path:
+        raise UserError("hpatches needs a folder: hpatches:DIR (the hpatches-sequences-release folder)")
+    return kind, path or None
+
+
+def load_split(spec: str, split: str, cache_dir: str | Path, seed: int = 0, max_images: int | None = None,
+               cfg: AerialConfig = AerialConfig()) -> tuple[list[Sequence], dict]:
+    """Sequences and manifest of one split of a dataset spec."""
+    kind, path = parse_dataset(spec)
+    if split not in SPLITS:
+        raise UserError(f"unknown split {split!r}; choose from {SPLITS}")
+    if kind == "aerial":
+        return build_aerial(path, cache_dir, split, seed, max_images, cfg)
+    sequences = load_hpatches(path)
+    if max_images:
+        sequences = sequences[:max_images]
+    if split == "standard":
+        return sequences, {"sequences": [s.name for s in sequences], "excluded": list(HPATCHES_EXCLUDED)}
+    rotated, manifest = rotate_sequences(sequences, seed)
+    manifest["excluded"] = list(HPATCHES_EXCLUDED)
+    return rotated, manifest

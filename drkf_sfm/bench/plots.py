@@ -1,0 +1,52 @@
+"""Figures of the homography benchmark: MMA against the pixel threshold (D2-Net style)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; never needs a display
+import matplotlib.pyplot as plt  # noqa: E402
+
+GROUP_TITLES = {"i": "illumination", "v": "viewpoint"}
+
+
+def plot_mma(results: dict, path: str | Path) -> Path:
+    """One panel per split (plus, for HPatches, its illumination and viewpoint halves), one
+    curve per method, MMA over thresholds 1..10 px. Returns ``path``."""
+    path = Path(path)
+    panels = []
+    for split, info in results["splits"].items():
+        title = f"{split} ({info['n_pairs']} pairs)"
+        panels.append((title, {m: e["mma"] for m, e in info["methods"].items()}))
+        groups = sorted({g for e in info["methods"].values() for g in e.get("groups", {})})
+        for g in groups:
+            curves = {m: e["groups"][g]["mma"] for m, e in info["methods"].items() if g in e.get("groups", {})}
+            n = next(iter(e["groups"][g]["n_pairs"] for e in info["methods"].values() if g in e.get("groups", {})))
+            panels.append((f"{split}: {GROUP_TITLES.get(g, g)} ({n} pairs)", curves))
+    cols = 3 if len(panels) % 3 == 0 and len(panels) > 2 else min(len(panels), 2) or 1
+    rows = (len(panels) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows), squeeze=False)
+    methods = list(dict.fromkeys(m for _, curves in panels for m in curves))
+    colors = {m: plt.get_cmap("tab10" if len(methods) <= 10 else "tab20")(i) for i, m in enumerate(methods)}
+    for ax, (title, curves) in zip(axes.flat, panels):
+        for m, mma in curves.items():
+            ts = sorted(int(t) for t in mma)
+            ax.plot(ts, [mma[str(t)] for t in ts], marker="o", ms=3, lw=1.8, label=m, color=colors[m])
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("threshold [px]")
+        ax.set_ylabel("MMA")
+        ax.set_xlim(1, 10)
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8, loc="upper left")
+    fig.suptitle(f"{results.get('dataset', '')}: mutual NN, {results['settings']['max_keypoints']} keypoints",
+                 fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
