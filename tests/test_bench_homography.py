@@ -318,9 +318,17 @@ def test_cli_end_to_end(tmp_path, monkeypatch):
     pytest.importorskip("drkf_sfm.matching.match")
     from drkf_sfm.cli import main
 
+    from drkf_sfm.models import build_model
+
     real = extractors.get_extractor
-    monkeypatch.setattr(extractors, "get_extractor",
-                        lambda name, **kw: _base_model_extractor() if name == "base-random" else real(name, **kw))
+
+    def get_extractor(name, max_keypoints=4096, device="auto"):
+        if name == "base-random":  # random weights: plumbing only
+            torch.manual_seed(0)
+            return extractors.ModelExtractor(build_model("base"), name, 512, "cpu")
+        return real(name, max_keypoints=max_keypoints, device=device)
+
+    monkeypatch.setattr(extractors, "get_extractor", get_extractor)
     src = _aerial_sources(tmp_path, textured=True)
     out = tmp_path / "cli"
     rc = main(["eval-homography", "--dataset", f"aerial:{src}", "--split", "both", "--features",
@@ -331,3 +339,15 @@ def test_cli_end_to_end(tmp_path, monkeypatch):
     assert set(res["splits"]) == {"standard", "rotated"}
     assert set(res["splits"]["rotated"]["methods"]) == {"sift", "base-random"}
     assert (out / "mma.png").exists()
+    assert res["splits"]["standard"]["methods"]["sift"]["mean_keypoints"] > 10
+
+
+def test_unavailable_method_is_skipped(tmp_path, capsys):
+    extractors = pytest.importorskip("drkf_sfm.features.extractors")
+    if extractors.available_extractors().get("xfeat"):
+        pytest.skip("xfeat is installed here")
+    src = _aerial_sources(tmp_path, n=1, textured=True)
+    res = evaluate(f"aerial:{src}", "standard", [("sift", _sift), "xfeat"], tmp_path / "o",
+                   work_size=160, matcher=_matcher(), progress=False, plot=False)
+    assert "xfeat" in res["skipped"] and "skipping xfeat" in capsys.readouterr().out
+    assert list(res["splits"]["standard"]["methods"]) == ["sift"]
