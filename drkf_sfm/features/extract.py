@@ -1,0 +1,113 @@
+"""Extraction stage: an image folder -> features.h5 (hloc layout, see ``h5io``).
+
+Images are resized (INTER_AREA) so the long side is at most ``resize_max`` before the
+extractor sees them, which bounds memory for 12000x9000 frames; keypoints are then mapped back
+to original pixels. The stage resumes: images already complete in the file are skipped.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
+
+from ..errors import UserError
+from . import h5io
+from .confs import identity, make_conf
+from .extractors import get_extractor
+from .images import ImageReadError, list_images, read_image
+
+logger = logging.getLogger(__name__)
+
+MIN_SIDE = 8  # one network cell; smaller images give no usable features
+
+
+def resize_image(image: np.ndarray, resize_max: int | None) -> np.ndarray:
+    """Shrink ``image`` with INTER_AREA so its long side is <= ``resize_max`` (never enlarge).
+
+    Each side is rounded separately, as in hloc, so the two axes may scale slightly differently.
+    """
+    h, w = image.shape[:2]
+    if not resize_max or max(h, w) <= resize_max:
+        return image
+    scale = resize_max / max(h, w)
+    size = (max(1, int(round(w * scale))), max(1, int(round(h * scale))))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def rescale_keypoints(keypoints: np.ndarray, original_size: tuple[int, int],
+                      resized_size: tuple[int, int]) -> np.ndarray:
+    """Map (N, 2) x, y from resized to original pixels: (kp + 0.5) * s - 0.5 per axis.
+
+    Sizes are (width, height). With pixel centres at integer coordinates, pixel edges are at
+    -0.5, so the map that sends image edges to image edges shifts by half a pixel.
+    """
+    s = np.array([original_size[0] / resized_size[0], original_size[1] / resized_size[1]],
+                 np.float64)
+    return ((keypoints.astype(np.float64) + 0.5) * s - 0.5).astype(np.float32)
+
+
+def main(conf: str, image_dir: Path, feature_path: Path, image_list: list[str] | None = None,
+         resize_max: int = 1600, max_keypoints: int = 4096, device: str = "auto",
+         overwrite: bool = False) -> Path:
+    """Extract features ``conf`` for the images of ``image_dir`` into ``feature_path``.
+
+    ``image_list``: names relative to ``image_dir`` (default: every image found). Unreadable
+    or too small images are skipped with one warning each; returns ``feature_path``.
+    """
+    image_dir, feature_path = Path(image_dir), Path(feature_path)
+    if max_keypoints < 1:
+        raise UserError(f"--max-keypoints must be at least 1, not {max_keypoints}")
+    if resize_max is not None and resize_max < 0:
+        raise UserError(f"--resize-max must be positive (or 0 for no resizing), not {resize_max}")
+    if not image_dir.is_dir():
+        raise UserError(f"image folder {image_dir} does not exist" if not image_dir.exists()
+                        else f"{image_dir} is not a folder")
+    names = list_images(image_dir) if image_list is None else [Path(n).as_posix() for n in image_list]
+    if not names:
+        raise UserError(f"no images (jpg, jpeg, png, tif, tiff) in {image_dir}")
+    cfg = make_conf(conf, max_keypoints, resize_max)
+    with h5io.open_output(feature_path, "features", identity(cfg), overwrite) as f:
+        done = set(h5io.list_names(f))
+        todo = [n for n in dict.fromkeys(names) if n not in done]
+        if not todo:
+            logger.info(f"all {len(names)} images already in {feature_path}")
+            return feature_path
+        if done:
+            logger.info(f"resuming: {len(names) - len(todo)} of {len(names)} images already done")
+        # Built only when there is work: resuming a finished run needs no weights.
+        extractor = get_extractor(conf, max_keypoints, device)
+        skipped = 0
+        with logging_redirect_tqdm():
+            for name in tqdm(todo, desc=f"extract {cfg['output']}", unit="img"):
+                if not _extract_one(extractor, f, image_dir, name, resize_max):
+                    skipped += 1
+        if skipped:
+            logger.warning(f"warning: skipped {skipped} of {len(todo)} images (see above)")
+    return feature_path
+
+
+def _extract_one(extractor, f, image_dir: Path, name: str, resize_max: int | None) -> bool:
+    try:
+        image = read_image(image_dir / name)
+    except ImageReadError as e:
+        logger.warning(f"warning: skipping {name}: {e}")
+        return False
+    h, w = image.shape
+    small = resize_image(image, resize_max)
+    del image  # the full-resolution frame can be >100 MB
+    sh, sw = small.shape
+    if min(sh, sw) < MIN_SIDE:
+        logger.warning(f"warning: skipping {name}: {w}x{h} px is smaller than "
+                       f"{MIN_SIDE}x{MIN_SIDE} after resizing to {sw}x{sh}")
+        return False
+    pred = extractor(small)
+    pred["keypoints"] = rescale_keypoints(pred["keypoints"], (w, h), (sw, sh))
+    # hloc's triangulation noise: detector noise (1 px) times the mean resize factor.
+    uncertainty = float(np.mean([w / sw, h / sh]))
+    h5io.write_features(f, name, pred, (w, h), uncertainty=uncertainty)
+    return True

@@ -1,0 +1,182 @@
+"""Which image pairs to match: exhaustive, sequential, or GPS nearest neighbours.
+
+Pairs files are hloc's plain text: one pair per line, two image names (relative to the image
+folder) separated by whitespace. Pairs are returned as (a, b) with a before b in the name
+order given, without duplicates or self-pairs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import UserError
+from ..features.h5io import check_output_path
+from ..features.images import list_images
+
+logger = logging.getLogger(__name__)
+
+STRATEGIES = ("gps", "exhaustive", "sequential")
+EXHAUSTIVE_FALLBACK_MAX = 100  # above this, images without GPS fall back to sequential pairs
+
+Pair = tuple[str, str]
+
+
+def exhaustive(names: list[str]) -> list[Pair]:
+    """All n(n-1)/2 pairs (i < j)."""
+    return [(names[i], names[j]) for i in range(len(names)) for j in range(i + 1, len(names))]
+
+
+def sequential(names: list[str], overlap: int = 10) -> list[Pair]:
+    """Each image with the next ``overlap`` images in the given order (video / flight lines)."""
+    if overlap < 1:
+        raise UserError(f"overlap must be at least 1, not {overlap}")
+    return [(names[i], names[j]) for i in range(len(names))
+            for j in range(i + 1, min(i + 1 + overlap, len(names)))]
+
+
+def read_gps(image_dir: Path, names: list[str]) -> dict[str, tuple[float, float, float | None] | None]:
+    """EXIF GPS of each image as (latitude deg, longitude deg, altitude m or None), or None.
+
+    Uses COLMAP's own EXIF reader (``pycolmap.Bitmap``), the code ``import_images`` uses to
+    write WGS84 pose priors, so pairs and priors agree. It decodes the image too (~40 ms for
+    2 MP), which keeps the project free of a separate EXIF dependency.
+    """
+    import pycolmap
+
+    out: dict[str, tuple[float, float, float | None] | None] = {}
+    for name in names:
+        path = Path(image_dir) / name
+        bitmap = pycolmap.Bitmap.read(str(path), False) if path.is_file() else None
+        if bitmap is None:
+            logger.warning(f"warning: cannot read {name} for its GPS position")
+            out[name] = None
+            continue
+        lat, lon, alt = bitmap.exif_latitude(), bitmap.exif_longitude(), bitmap.exif_altitude()
+        ok = lat is not None and lon is not None and math.isfinite(lat) and math.isfinite(lon)
+        out[name] = (float(lat), float(lon), None if alt is None else float(alt)) if ok else None
+    return out
+
+
+def wgs84_to_ecef(lat_lon_alt: np.ndarray) -> np.ndarray:
+    """(N, 3) latitude deg, longitude deg, height m -> (N, 3) earth-centred metres (WGS84)."""
+    a, f = 6378137.0, 1 / 298.257223563
+    e2 = f * (2 - f)
+    lat, lon = np.radians(lat_lon_alt[:, 0]), np.radians(lat_lon_alt[:, 1])
+    h = lat_lon_alt[:, 2]
+    n = a / np.sqrt(1 - e2 * np.sin(lat) ** 2)
+    return np.stack([(n + h) * np.cos(lat) * np.cos(lon), (n + h) * np.cos(lat) * np.sin(lon),
+                     (n * (1 - e2) + h) * np.sin(lat)], -1)
+
+
+def nearest_neighbors(xyz: np.ndarray, num_neighbors: int | None, radius_m: float | None,
+                      chunk: int = 256) -> list[tuple[int, int]]:
+    """Index pairs (i < j) where j is among the k nearest of i (or i of j), within the radius."""
+    n = len(xyz)
+    k = n - 1 if not num_neighbors else min(num_neighbors, n - 1)
+    pairs = set()
+    for i0 in range(0, n, chunk):
+        d2 = ((xyz[i0:i0 + chunk, None, :] - xyz[None, :, :]) ** 2).sum(-1)
+        d2[np.arange(len(d2)), np.arange(i0, i0 + len(d2))] = np.inf
+        if radius_m is not None:
+            d2[d2 > radius_m ** 2] = np.inf
+        if k <= 0:
+            continue
+        nn = np.argpartition(d2, k - 1, axis=1)[:, :k]  # k <= n - 1
+        for r, row in enumerate(nn):
+            i = i0 + r
+            for j in row[np.isfinite(d2[r, row])]:
+                pairs.add((min(i, int(j)), max(i, int(j))))
+    return sorted(pairs)
+
+
+def from_gps(image_dir: Path, names: list[str], num_neighbors: int | None = 20,
+             radius_m: float | None = None, *, overlap: int = 10,
+             gps: dict | None = None) -> list[Pair]:
+    """Pairs of GPS nearest neighbours: each image with its ``num_neighbors`` nearest camera
+    positions (3-D, WGS84 -> ECEF), only those within ``radius_m`` if given.
+
+    Altitude counts only when every image has one. Images without GPS are paired with all
+    others (<= 100 images) or with their ``overlap`` sequential neighbours; with fewer than two
+    GPS positions the whole set falls back the same way. ``gps``: precomputed ``read_gps``.
+    """
+    if not num_neighbors and radius_m is None:
+        raise UserError("gps pairs need a number of neighbours or a radius")
+    if radius_m is not None and radius_m <= 0:
+        raise UserError(f"radius must be positive, not {radius_m}")
+    gps = read_gps(image_dir, names) if gps is None else gps
+    located = [i for i, n in enumerate(names) if gps.get(n) is not None]
+    missing = [i for i in range(len(names)) if gps.get(names[i]) is None]
+    fallback = "exhaustive" if len(names) <= EXHAUSTIVE_FALLBACK_MAX else f"sequential (overlap {overlap})"
+    if len(located) < 2:
+        logger.warning(f"warning: {len(names) - len(located)} of {len(names)} images have no GPS; "
+                       f"using {fallback} pairs")
+        return exhaustive(names) if len(names) <= EXHAUSTIVE_FALLBACK_MAX else sequential(names, overlap)
+    pos = np.array([gps[names[i]] if gps[names[i]][2] is not None else (*gps[names[i]][:2], np.nan)
+                    for i in located], np.float64)
+    if np.isnan(pos[:, 2]).any():
+        pos[:, 2] = 0.0  # mixing heights with missing ones would distort distances
+    idx = {(located[i], located[j]) for i, j in nearest_neighbors(wgs84_to_ecef(pos), num_neighbors, radius_m)}
+    if missing:
+        logger.warning(f"warning: {len(missing)} of {len(names)} images have no GPS "
+                       f"(e.g. {names[missing[0]]}); pairing them {fallback}")
+        for i in missing:
+            partners = (range(len(names)) if len(names) <= EXHAUSTIVE_FALLBACK_MAX
+                        else range(max(0, i - overlap), min(len(names), i + overlap + 1)))
+            idx.update((min(i, j), max(i, j)) for j in partners if j != i)
+    return [(names[i], names[j]) for i, j in sorted(idx)]
+
+
+def write_pairs(pairs: list[Pair], path: Path) -> Path:
+    """Write a pairs file (one ``a b`` per line), atomically."""
+    path = check_output_path(path)
+    for a, b in pairs:
+        for name in (a, b):
+            if not name or any(c.isspace() for c in name):
+                raise UserError(f"image name {name!r} contains whitespace; pairs files cannot hold it")
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.writelines(f"{a} {b}\n" for a, b in pairs)
+    os.replace(tmp, path)
+    return path
+
+
+def read_pairs(path: Path) -> list[Pair]:
+    """Read a pairs file; blank lines and ``#`` comments are skipped, extra columns ignored."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"pairs file {path} does not exist")
+    pairs = []
+    with open(path, encoding="utf-8") as f:
+        for lineno, line in enumerate(f, 1):
+            parts = line.split()
+            if not parts or parts[0].startswith("#"):
+                continue
+            if len(parts) < 2:
+                raise UserError(f"{path}:{lineno}: expected two image names, got {line.strip()!r}")
+            pairs.append((parts[0], parts[1]))
+    return pairs
+
+
+def main(image_dir: Path, output: Path, strategy: str = "gps", num_neighbors: int | None = 20,
+         radius_m: float | None = None, overlap: int = 10) -> Path:
+    """Write the pairs of the images in ``image_dir`` chosen by ``strategy`` to ``output``."""
+    if strategy not in STRATEGIES:
+        raise UserError(f"unknown pair strategy {strategy!r}; choose from {', '.join(STRATEGIES)}")
+    names = list_images(image_dir)
+    if not names:
+        raise UserError(f"no images (jpg, jpeg, png, tif, tiff) in {image_dir}")
+    check_output_path(output)
+    if strategy == "exhaustive":
+        pairs = exhaustive(names)
+    elif strategy == "sequential":
+        pairs = sequential(names, overlap)
+    else:
+        pairs = from_gps(image_dir, names, num_neighbors, radius_m, overlap=overlap)
+    write_pairs(pairs, output)
+    logger.info(f"{len(pairs)} {strategy} pairs of {len(names)} images -> {output}")
+    return Path(output)
