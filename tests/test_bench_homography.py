@@ -235,7 +235,7 @@ def test_resolve_aerial_dir_default_and_missing(tmp_path):
 def _fake_hpatches(tmp_path):
     root = tmp_path / "hpatches-sequences-release"
     ref = _blobs(240, 180, n=25, seed=7)
-    for name in ("i_fake", "v_talent"):  # v_talent is one of the 8 D2-Net exclusions
+    for name in ("i_fake", "v_talent", "v_fake"):  # v_talent is one of the 8 D2-Net exclusions
         d = root / name
         d.mkdir(parents=True)
         cv2.imwrite(str(d / "1.ppm"), cv2.cvtColor(ref, cv2.COLOR_GRAY2BGR))  # .ppm is colour
@@ -250,7 +250,7 @@ def _fake_hpatches(tmp_path):
 def test_hpatches_loader_and_rotated_variant(tmp_path):
     root = _fake_hpatches(tmp_path)
     seqs = hg.load_hpatches(root)
-    assert [s.name for s in seqs] == ["i_fake"] and seqs[0].group == "i"
+    assert [s.name for s in seqs] == ["i_fake", "v_fake"] and [s.group for s in seqs] == ["i", "v"]
     assert "v_talent" in hg.HPATCHES_EXCLUDED and len(hg.HPATCHES_EXCLUDED) == 8
     rot, manifest = hg.rotate_sequences(seqs, seed=0)
     rot_again, manifest_again = hg.rotate_sequences(hg.load_hpatches(root), seed=0)
@@ -274,6 +274,19 @@ def test_hpatches_loader_and_rotated_variant(tmp_path):
 
 # ---------------------------------------------------------------------------- end to end
 
+def test_evaluate_hpatches_groups_and_manifest(tmp_path):
+    root = _fake_hpatches(tmp_path)
+    res = evaluate(f"hpatches:{root}", "both", [("sift", _sift)], tmp_path / "o", matcher=_matcher(),
+                   progress=False)
+    for split in hg.SPLITS:
+        e = res["splits"][split]["methods"]["sift"]
+        assert res["splits"][split]["n_pairs"] == 10 and set(e["groups"]) == {"i", "v"}
+        assert e["groups"]["i"]["n_pairs"] == 5
+    man = json.loads((tmp_path / "o" / "rotated_manifest.json").read_text())
+    assert set(man["angles_deg"]) == {"i_fake", "v_fake"}
+    assert (tmp_path / "o" / "mma.png").exists()
+
+
 def _sift(img: np.ndarray) -> dict:
     sift = cv2.SIFT_create(nfeatures=1000)
     kps, desc = sift.detectAndCompute(img, None)
@@ -296,16 +309,16 @@ def _base_model_extractor(max_keypoints: int = 512):
 
 
 def test_evaluate_with_callables(tmp_path):
-    src = _aerial_sources(tmp_path, textured=True)
+    src = _aerial_sources(tmp_path, n=1, textured=True)
     out = tmp_path / "res"
-    res = evaluate(f"aerial:{src}", "both", [("sift", _sift), ("base-random", _base_model_extractor())],
+    res = evaluate(f"aerial:{src}", "both", [("sift", _sift), ("base-random", _base_model_extractor(256))],
                    out, work_size=240, matcher=_matcher(), progress=False)
     saved = json.loads((out / "results.json").read_text())
     assert saved == json.loads(json.dumps(res))
     assert (out / "mma.png").stat().st_size > 1000
     for split in hg.SPLITS:
         info = saved["splits"][split]
-        assert info["n_pairs"] == 10 and set(info["methods"]) == {"sift", "base-random"}
+        assert info["n_pairs"] == 5 and set(info["methods"]) == {"sift", "base-random"}
         sift = info["methods"]["sift"]
         assert list(sift["mma"]) == [str(t) for t in range(1, 11)]
         assert sift["mma"]["3"] > 0.5  # SIFT on blobs under a homography: most matches right

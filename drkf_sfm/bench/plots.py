@@ -42,7 +42,7 @@ def plot_mma(results: dict, path: str | Path) -> Path:
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
-    axes.flat[0].legend(fontsize=8, loc="upper left")
+    axes.flat[0].legend(fontsize=8, loc="lower right")
     fig.suptitle(f"{results.get('dataset', '')}: mutual NN, {results['settings']['max_keypoints']} keypoints",
                  fontsize=10)
     fig.tight_layout()
