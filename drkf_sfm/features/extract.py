@@ -18,7 +18,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 from ..errors import UserError
 from . import h5io
 from .confs import identity, make_conf
-from .extractors import get_extractor
+from .extractors import check_extractor, get_extractor
 from .images import ImageReadError, list_images, read_image
 
 logger = logging.getLogger(__name__)
@@ -70,6 +70,7 @@ def main(conf: str, image_dir: Path, feature_path: Path, image_list: list[str] |
     names = list_images(image_dir) if image_list is None else [Path(n).as_posix() for n in image_list]
     if not names:
         raise UserError(f"no images (jpg, jpeg, png, tif, tiff) in {image_dir}")
+    check_extractor(conf)
     cfg = make_conf(conf, max_keypoints, resize_max)
     with h5io.open_output(feature_path, "features", identity(cfg), overwrite) as f:
         done = set(h5io.list_names(f))
@@ -79,8 +80,9 @@ def main(conf: str, image_dir: Path, feature_path: Path, image_list: list[str] |
             return feature_path
         if done:
             logger.info(f"resuming: {len(names) - len(todo)} of {len(names)} images already done")
-        # Built only when there is work: resuming a finished run needs no weights.
-        extractor = get_extractor(conf, max_keypoints, device)
+        # Built lazily: resuming a finished run (or one where only unreadable images are
+        # left) needs no weights.
+        extractor = _Lazy(conf, max_keypoints, device)
         skipped = 0
         with logging_redirect_tqdm():
             for name in tqdm(todo, desc=f"extract {cfg['output']}", unit="img"):
@@ -91,11 +93,23 @@ def main(conf: str, image_dir: Path, feature_path: Path, image_list: list[str] |
     return feature_path
 
 
+class _Lazy:
+    """The extractor, built on first use."""
+
+    def __init__(self, conf: str, max_keypoints: int, device: str):
+        self.args, self.extractor = (conf, max_keypoints, device), None
+
+    def __call__(self, gray: np.ndarray) -> dict:
+        if self.extractor is None:
+            self.extractor = get_extractor(*self.args)
+        return self.extractor(gray)
+
+
 def _extract_one(extractor, f, image_dir: Path, name: str, resize_max: int | None) -> bool:
     try:
         image = read_image(image_dir / name)
     except ImageReadError as e:
-        logger.warning(f"warning: skipping {name}: {e}")
+        logger.warning(f"warning: skipping {name}: {e.reason}")
         return False
     h, w = image.shape
     small = resize_image(image, resize_max)

@@ -287,6 +287,20 @@ def available_extractors() -> dict[str, bool]:
     return out
 
 
+def check_extractor(name: str) -> None:
+    """Raise the ``UserError`` that ``get_extractor(name)`` would, without building anything
+    heavy: unknown name, missing weights file, or weights/package not installed."""
+    if name.endswith(".pt"):
+        if not Path(name).expanduser().is_file():
+            raise UserError(f"weights file {Path(name).expanduser()} does not exist")
+        return
+    if name not in _REGISTRY:
+        raise UserError(f"unknown features {name!r}; choose from {', '.join(_REGISTRY)} "
+                        "or give a path to a .pt weights file")
+    if not available_extractors()[name]:
+        get_extractor(name)  # raises its specific ExtractorUnavailable
+
+
 def get_extractor(name: str, max_keypoints: int = 4096, device: str = "auto") -> Extractor:
     """The extractor ``name`` (registry name, or a path to a ``.pt`` weights file)."""
     if name.endswith(".pt"):
@@ -295,6 +309,5 @@ def get_extractor(name: str, max_keypoints: int = 4096, device: str = "auto") ->
             raise UserError(f"weights file {path} does not exist")
         return ModelExtractor(_load(str(path), device), str(path), max_keypoints, device)
     if name not in _REGISTRY:
-        raise UserError(f"unknown features {name!r}; choose from {', '.join(_REGISTRY)} "
-                        "or give a path to a .pt weights file")
+        check_extractor(name)
     return _REGISTRY[name](max_keypoints, device, name)

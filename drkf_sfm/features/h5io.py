@@ -180,8 +180,8 @@ def repair(f: h5py.File) -> list[str]:
         for key in list(group.keys()):
             item = group[key]
             if isinstance(item, h5py.Group) and DONE not in item.attrs and prune(item):
-                del group[key]
                 removed.append(item.name.lstrip("/"))
+                del group[key]
         return len(group) == 0
 
     prune(f)

@@ -21,6 +21,10 @@ _READ_FLAGS = cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH | cv2.IMREAD_IGNORE_ORI
 class ImageReadError(UserError):
     """An image file that cannot be decoded (empty, truncated, not an image)."""
 
+    def __init__(self, path: Path, reason: str):
+        super().__init__(f"cannot read {path}: {reason}")
+        self.path, self.reason = path, reason
+
 
 def list_images(image_dir: Path) -> list[str]:
     """Image files under ``image_dir`` (recursive) as sorted relative POSIX paths.
@@ -70,17 +74,17 @@ def read_image(path: str | Path) -> np.ndarray:
     try:
         size = path.stat().st_size
     except OSError as e:
-        raise ImageReadError(f"cannot read {path}: {e.strerror or e}") from None
+        raise ImageReadError(path, str(e.strerror or e)) from None
     if size == 0:
-        raise ImageReadError(f"cannot read {path}: empty file (0 bytes)")
+        raise ImageReadError(path, "empty file (0 bytes)")
     try:
         # imdecode on the raw bytes: works for any path encoding and never raises on bad data.
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as e:
-        raise ImageReadError(f"cannot read {path}: {e.strerror or e}") from None
+        raise ImageReadError(path, str(e.strerror or e)) from None
     image = cv2.imdecode(data, _READ_FLAGS)
     if image is None or image.size == 0:
-        raise ImageReadError(f"cannot read {path}: not a decodable image (corrupt or unsupported)")
+        raise ImageReadError(path, "not a decodable image (corrupt or unsupported)")
     if image.ndim == 3:  # some decoders ignore IMREAD_GRAYSCALE for exotic layouts
         code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
         image = cv2.cvtColor(image, code) if image.shape[2] in (3, 4) else image[..., 0]

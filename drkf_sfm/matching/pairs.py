@@ -163,11 +163,13 @@ def read_pairs(path: Path) -> list[Pair]:
 
 
 def main(image_dir: Path, output: Path, strategy: str = "gps", num_neighbors: int | None = 20,
-         radius_m: float | None = None, overlap: int = 10) -> Path:
-    """Write the pairs of the images in ``image_dir`` chosen by ``strategy`` to ``output``."""
+         radius_m: float | None = None, overlap: int = 10,
+         image_list: list[str] | None = None) -> Path:
+    """Write the pairs of the images in ``image_dir`` (or ``image_list``, names relative to
+    it, in that order) chosen by ``strategy`` to ``output``."""
     if strategy not in STRATEGIES:
         raise UserError(f"unknown pair strategy {strategy!r}; choose from {', '.join(STRATEGIES)}")
-    names = list_images(image_dir)
+    names = list_images(image_dir) if image_list is None else list(dict.fromkeys(image_list))
     if not names:
         raise UserError(f"no images (jpg, jpeg, png, tif, tiff) in {image_dir}")
     check_output_path(output)
