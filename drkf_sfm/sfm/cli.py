@@ -23,6 +23,14 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
 
 
+def _add_vertical(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--georef-vertical", choices=("auto", "level", "gps"), default="auto",
+                   help="geo-registration: 'level' takes the cameras' mean viewing direction "
+                        "as down and uses GPS altitude only as an offset (drifting altitude "
+                        "cannot tilt the model), 'gps' fits all three GPS axes, 'auto' "
+                        "levels nadir surveys (default)")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the SfM sub-commands to the ``drkf-sfm`` parser."""
     p = subparsers.add_parser(
@@ -40,6 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="auto")
     p.add_argument("--overwrite", action="store_true", help="redo every stage")
     _add_common(p)
+    _add_vertical(p)
     p.set_defaults(func=_reconstruct)
 
     p = subparsers.add_parser(
@@ -64,6 +73,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-priors", action="store_true",
                    help="ignore the database's pose priors in bundle adjustment")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
+    _add_vertical(p)
     p.set_defaults(func=_map)
 
 
@@ -75,7 +85,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
         num_neighbors=args.num_neighbors, max_keypoints=args.max_keypoints,
         resize_max=args.resize_max, device=args.device, use_priors=not args.no_priors,
         verbose=args.verbose, overwrite=args.overwrite, camera_mode=args.camera_mode,
-        gps_std=tuple(args.gps_std))
+        gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical)
     if rec is None:
         print("drkf-sfm reconstruct: no model could be built; see report.json")
         return 1
@@ -105,7 +115,8 @@ def _map(args: argparse.Namespace) -> int:
     with reconstruct.output_lock(out):
         rec = reconstruct.map_and_register(args.database, args.images, out, gps,
                                            use_priors=not args.no_priors,
-                                           verbose=args.verbose)
+                                           verbose=args.verbose,
+                                           vertical=args.georef_vertical)
     if rec is None:
         print("drkf-sfm map: no model could be built")
         return 1

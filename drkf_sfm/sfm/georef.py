@@ -91,6 +91,8 @@ class GeoResult:
     num_inliers: int = 0
     residuals: dict[str, tuple[float, float]] = field(default_factory=dict)  # name -> (h, v)
     gps_enu: dict[str, np.ndarray] = field(default_factory=dict)
+    vertical: str = ""
+    nadir_tilt_deg: float | None = None   # mean viewing direction vs straight down
 
     def stats(self) -> dict[str, Any]:
         if not self.residuals:
@@ -113,6 +115,8 @@ class GeoResult:
                          "rotation_xyzw": [float(v) for v in self.sim.rotation.quat],
                          "translation": [float(v) for v in self.sim.translation]}
             d["num_inliers"] = self.num_inliers
+            d["vertical"] = self.vertical
+            d["mean_view_tilt_from_nadir_deg"] = self.nadir_tilt_deg
         if self.residuals:
             d["residuals"] = self.stats()
             d["per_image"] = {n: {"horizontal_m": h, "vertical_m": v}
@@ -131,15 +135,89 @@ def residuals(rec: pycolmap.Reconstruction, gps_enu: Mapping[str, np.ndarray]
     return out
 
 
+# A survey counts as nadir (camera "down" = gravity) when every camera looks within this
+# angle of the mean viewing direction.
+MAX_NADIR_SPREAD_DEG = 35.0
+VERTICAL_MODES = ("auto", "level", "gps")
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation matrix taking unit vector ``a`` to unit vector ``b``."""
+    axis = np.cross(a, b)
+    sin, cos = np.linalg.norm(axis), float(np.dot(a, b))
+    if sin < 1e-12:
+        return np.eye(3) if cos > 0 else np.diag([1.0, -1.0, -1.0])
+    return pycolmap.Rotation3d(axis / sin * np.arctan2(sin, cos)).matrix()
+
+
+def nadir_down(rec: pycolmap.Reconstruction, names: Sequence[str]) -> np.ndarray | None:
+    """Mean viewing direction of the cameras if they all look roughly the same way, else None."""
+    views = np.array([rec.find_image_with_name(n).viewing_direction() for n in names])
+    down = views.mean(axis=0)
+    down /= np.linalg.norm(down)
+    spread = np.degrees(np.arccos(np.clip(views @ down, -1.0, 1.0))).max()
+    return down if spread <= MAX_NADIR_SPREAD_DEG else None
+
+
+def _ransac(max_error: float) -> pycolmap.RANSACOptions:
+    ransac = pycolmap.RANSACOptions(max_error=max_error)
+    ransac.random_seed = 0
+    return ransac
+
+
+def _similarity_2d(src: np.ndarray, tgt: np.ndarray) -> tuple[complex, complex]:
+    """Least-squares 2D similarity tgt = a * src + b on points as complex numbers (closed form)."""
+    zs, zt = src[:, 0] + 1j * src[:, 1], tgt[:, 0] + 1j * tgt[:, 1]
+    ms, mt = zs.mean(), zt.mean()
+    a = np.vdot(zs - ms, zt - mt) / np.vdot(zs - ms, zs - ms)
+    return complex(a), complex(mt - a * ms)
+
+
+def _level_sim3(sim: pycolmap.Sim3d, centres: np.ndarray, views: np.ndarray,
+                target: np.ndarray, inliers: np.ndarray) -> pycolmap.Sim3d | None:
+    """Refine a 3D GPS fit ``sim`` so that the cameras' mean viewing direction points down.
+
+    Rotates the model about the inliers' centroid until the mean viewing direction is -z, then
+    refits the horizontal part (closed-form 2D similarity on the RANSAC inliers) and takes the
+    height offset as the median: the GPS altitude no longer sets the tilt, so a drifting
+    altitude cannot roll the model about the flight line.
+    """
+    moved = np.array([sim * c for c in centres])
+    R_sim = sim.rotation.matrix()
+    down = (views @ R_sim.T).mean(axis=0)
+    down /= np.linalg.norm(down)
+    R = _rotation_between(-down, np.array([0.0, 0.0, 1.0]))
+    c0 = moved[inliers].mean(axis=0)
+    level = pycolmap.Sim3d(1.0, pycolmap.Rotation3d(R), c0 - R @ c0)
+    lev = np.array([level * c for c in moved])
+    a, b = _similarity_2d(lev[inliers], target[inliers])
+    if abs(a) < 1e-9:
+        return None
+    yaw = pycolmap.Sim3d(abs(a), pycolmap.Rotation3d(np.array([0.0, 0.0, np.angle(a)])),
+                         np.array([b.real, b.imag, 0.0]))
+    out = np.array([yaw * c for c in lev])
+    dz = float(np.median(target[inliers, 2] - out[inliers, 2]))
+    return pycolmap.Sim3d(1.0, pycolmap.Rotation3d(), np.array([0.0, 0.0, dz])) * yaw * level * sim
+
+
 def georegister(rec: pycolmap.Reconstruction, gps: Mapping[str, LLA | None],
                 origin: LLA | None = None, max_error: float = 15.0,
-                min_common_images: int = 3) -> GeoResult:
-    """Align ``rec`` in place to the GPS positions with a robust Sim3 (LO-RANSAC in pycolmap).
+                min_common_images: int = 3, vertical: str = "auto") -> GeoResult:
+    """Align ``rec`` in place to the GPS positions with a robust Sim3 (pycolmap LO-RANSAC).
 
-    ``max_error`` is the RANSAC inlier threshold in metres (2-3x the GPS error). Refuses, with
-    a warning and ``registered=False``, when the registered cameras' GPS positions are too few
-    or collinear. Residuals are reported either way when the model is already in ENU.
+    The Sim3 comes from pycolmap's LO-RANSAC on the camera centres (inliers within
+    ``max_error`` metres, 2-3x the GPS error).
+
+    ``max_error`` is the RANSAC inlier threshold in metres (2-3x the GPS error).
+    ``vertical``: ``gps`` fits all three GPS axes; ``level`` takes the cameras' mean viewing
+    direction as down and uses the GPS altitude only for the height offset (consumer GPS/baro
+    altitude drifts by tens of metres and would otherwise roll the model about the flight
+    line); ``auto`` levels nadir surveys (all cameras within 35 deg of one direction).
+    Refuses, with a warning and ``registered=False``, when the registered cameras' GPS
+    positions are too few or collinear.
     """
+    if vertical not in VERTICAL_MODES:
+        raise ValueError(f"vertical must be one of {VERTICAL_MODES}, not {vertical!r}")
     origin = origin or enu_origin(gps)
     if origin is None:
         return GeoResult(None, False, "no image has GPS")
@@ -147,23 +225,42 @@ def georegister(rec: pycolmap.Reconstruction, gps: Mapping[str, LLA | None],
     names = sorted(n for n in gps_enu
                    if (im := rec.find_image_with_name(n)) is not None and im.has_pose)
     result = GeoResult(origin, False, num_gps=len(gps_enu), gps_enu=gps_enu)
-    reason = degenerate_reason(np.array([gps_enu[n] for n in names]).reshape(-1, 3))
+    target = np.array([gps_enu[n] for n in names]).reshape(-1, 3)
+    reason = degenerate_reason(target)
     if reason:
         result.reason = reason
         logger.warning("Not geo-registering: %s.", reason)
         return result
-    ransac = pycolmap.RANSACOptions(max_error=max_error)
-    ransac.random_seed = 0
     sim = pycolmap.align_reconstruction_to_locations(
-        rec, names, np.array([gps_enu[n] for n in names]),
-        min_common_images=min_common_images, ransac_options=ransac)
+        rec, names, target, min_common_images=min_common_images,
+        ransac_options=_ransac(max_error))
     if sim is None:
         result.reason = "robust Sim3 found no consensus between model and GPS"
         logger.warning("Not geo-registering: %s (threshold %.1f m).", result.reason, max_error)
         return result
+    result.vertical = "GPS altitude fitted (3D similarity)"
+    if vertical != "gps":
+        down = nadir_down(rec, names)
+        if down is None and vertical == "level":
+            logger.warning("Cameras do not share one viewing direction: fitting the GPS "
+                           "altitude instead of levelling.")
+        if down is not None:
+            centres = np.array([rec.find_image_with_name(n).projection_center() for n in names])
+            views = np.array([rec.find_image_with_name(n).viewing_direction() for n in names])
+            inliers = np.linalg.norm(np.array([sim * c for c in centres]) - target,
+                                     axis=1) <= max_error
+            if inliers.sum() < 3:
+                inliers[:] = True
+            levelled = _level_sim3(sim, centres, views, target, inliers)
+            if levelled is not None:
+                sim = levelled
+                result.vertical = ("levelled: mean viewing direction = down, "
+                                   "GPS altitude sets the height offset only")
     rec.transform(sim)
     result.sim, result.registered = sim, True
     result.residuals = residuals(rec, gps_enu)
-    result.num_inliers = int(sum(np.linalg.norm(
-        rec.find_image_with_name(n).projection_center() - gps_enu[n]) <= max_error for n in names))
+    result.num_inliers = int(sum(result.residuals[n][0] <= max_error for n in names))
+    views = np.array([rec.find_image_with_name(n).viewing_direction() for n in names])
+    result.nadir_tilt_deg = float(np.degrees(np.arccos(np.clip(
+        -views.mean(axis=0)[2] / np.linalg.norm(views.mean(axis=0)), -1, 1))))
     return result

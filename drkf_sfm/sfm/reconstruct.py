@@ -152,7 +152,8 @@ class _Timer:
 def map_and_register(database_path: str | Path, image_dir: str | Path, output_dir: str | Path,
                      gps: Mapping[str, georef.LLA | None], use_priors: bool = True,
                      verbose: bool = False, skip_mapping: bool = False,
-                     max_error: float = GEOREF_MAX_ERROR, timer: _Timer | None = None,
+                     max_error: float = GEOREF_MAX_ERROR, vertical: str = "auto",
+                     timer: _Timer | None = None,
                      settings: Mapping[str, Any] | None = None
                      ) -> pycolmap.Reconstruction | None:
     """Map (unless ``skip_mapping`` and a model exists), geo-register, write the report."""
@@ -171,7 +172,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     geo = None
     if rec is not None and any(p is not None for p in gps.values()):
         with timer.stage("georef"):
-            geo = georef.georegister(rec, gps, max_error=max_error)
+            geo = georef.georegister(rec, gps, max_error=max_error, vertical=vertical)
         if geo.registered:
             mapping.write_model(rec, model_dir)
             s = geo.stats()
@@ -184,9 +185,9 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         logger.warning("No image has GPS: the model is in an arbitrary frame and scale.")
 
     with timer.stage("report"):
-        num_images = len(gps)
-        rep = report.build_report(rec, num_images, geo, timer.timings, settings)
-        report.write_outputs(rec, geo, output_dir, rep)
+        report.write_figures(rec, geo, output_dir)
+    rep = report.build_report(rec, len(gps), geo, timer.timings, settings)
+    report.write_json(output_dir / "report.json", rep)
     logger.info("[report] %s", output_dir / "report.json")
     return rec
 
@@ -195,13 +196,16 @@ def main(image_dir: str | Path, output_dir: str | Path, features: str = "drkf",
          pairs: str = "gps", num_neighbors: int = 20, max_keypoints: int = 4096,
          resize_max: int = 1600, device: str = "auto", use_priors: bool = True,
          verbose: bool = False, overwrite: bool = False, camera_mode: str = "per-camera",
-         gps_std: tuple[float, float] = database.DEFAULT_GPS_STD
-         ) -> pycolmap.Reconstruction | None:
+         gps_std: tuple[float, float] = database.DEFAULT_GPS_STD,
+         georef_vertical: str = "auto") -> pycolmap.Reconstruction | None:
     """Run the whole pipeline; returns the (geo-registered) model, or None if mapping failed.
 
     Images without GPS make the run fall back to exhaustive (or, for many images, sequential)
-    pairs and an unregistered model without priors.
+    pairs and an unregistered model without priors. ``georef_vertical`` is passed to
+    ``georef.georegister`` (``auto`` levels nadir surveys instead of trusting GPS altitude).
     """
+    if georef_vertical not in georef.VERTICAL_MODES:
+        raise UserError(f"vertical mode must be one of {', '.join(georef.VERTICAL_MODES)}")
     if pairs not in PAIR_STRATEGIES:
         raise UserError(f"--pairs must be one of {', '.join(PAIR_STRATEGIES)}, not {pairs!r}")
     image_dir = Path(image_dir)
@@ -210,13 +214,14 @@ def main(image_dir: str | Path, output_dir: str | Path, features: str = "drkf",
     with output_lock(output_dir):
         return _run(image_dir, output_dir, names, features, pairs, num_neighbors,
                     max_keypoints, resize_max, device, use_priors, verbose, overwrite,
-                    camera_mode, gps_std)
+                    camera_mode, gps_std, georef_vertical)
 
 
 def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str,
          num_neighbors: int, max_keypoints: int, resize_max: int, device: str,
          use_priors: bool, verbose: bool, overwrite: bool, camera_mode: str,
-         gps_std: tuple[float, float]) -> pycolmap.Reconstruction | None:
+         gps_std: tuple[float, float], georef_vertical: str
+         ) -> pycolmap.Reconstruction | None:
     from ..features import extract
     from ..matching import match as matcher
     from ..matching import pairs as pairs_mod
@@ -227,7 +232,7 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
     settings = {"features": features, "max_keypoints": max_keypoints,
                 "resize_max": resize_max, "pairs": pairs, "num_neighbors": num_neighbors,
                 "use_priors": use_priors, "camera_mode": camera_mode,
-                "gps_std_m": list(gps_std)}
+                "gps_std_m": list(gps_std), "georef_vertical": georef_vertical}
     if overwrite:
         for p in (pairs_path, db_path, out / "state.json"):
             p.unlink(missing_ok=True)
@@ -316,7 +321,8 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
     if not skip:
         state.forget("map")
     rec = map_and_register(db_path, image_dir, out, gps, use_priors=priors, verbose=verbose,
-                           skip_mapping=skip, timer=timer, settings=settings)
+                           skip_mapping=skip, vertical=georef_vertical, timer=timer,
+                           settings=settings)
     if rec is not None:
         state.mark("map", key)
     return rec

@@ -120,11 +120,10 @@ def plot_overview(rec: pycolmap.Reconstruction | None, geo: GeoResult | None,
     return path
 
 
-def write_outputs(rec: pycolmap.Reconstruction | None, geo: GeoResult | None,
-                  output_dir: str | Path, report: Mapping[str, Any]) -> None:
-    """report.json, overview.png and (with a model) points.ply into ``output_dir``."""
+def write_figures(rec: pycolmap.Reconstruction | None, geo: GeoResult | None,
+                  output_dir: str | Path) -> None:
+    """overview.png and (with a model) points.ply into ``output_dir``."""
     output_dir = Path(output_dir)
     if rec is not None:
         rec.export_PLY(str(output_dir / "points.ply"))
     plot_overview(rec, geo, output_dir / "overview.png")
-    write_json(output_dir / "report.json", report)
