@@ -39,7 +39,7 @@ def test_pairs_ground_truth_homography():
     img[140:150, 170:180] = 255
     data = HomographyPairs([img], crop=128, seed=3, base_scale=(0.8, 0.9))
     for i in range(10):
-        v0, v1, H, m0, m1 = data[i]
+        v0, v1, H, m0, m1 = data[i][:5]
         a, b = v0[0].numpy(), v1[0].numpy()
         if a.max() < 0.6 or b.max() < 0.6:
             continue

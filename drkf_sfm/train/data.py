@@ -76,6 +76,24 @@ def _photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(x, 0, 1)
 
 
+def corner_targets(img: np.ndarray, mask: np.ndarray, max_corners: int) -> np.ndarray:
+    """A (H, W) float map with 1 at Shi-Tomasi corners of ``img`` inside ``mask``, 0 elsewhere.
+
+    The detector head is taught to fire on these (see losses.detector_bce): corners are
+    rotation-covariant, well localised and cheap, which a self-supervised detector term did not
+    give us in a CPU-sized training budget (README, "Training").
+    """
+    target = np.zeros(img.shape, np.float32)
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    pts = cv2.goodFeaturesToTrack(img, max_corners, qualityLevel=0.01, minDistance=3, blockSize=3)
+    if pts is not None:
+        xy = np.round(pts[:, 0]).astype(int)
+        xy = xy[(xy[:, 0] >= 0) & (xy[:, 1] >= 0) & (xy[:, 0] < img.shape[1]) & (xy[:, 1] < img.shape[0])]
+        xy = xy[inner[xy[:, 1], xy[:, 0]]]
+        target[xy[:, 1], xy[:, 0]] = 1.0
+    return target
+
+
 def random_homography(rng: np.random.Generator, center: np.ndarray, out_size: int,
                       scale: float, rotation_deg: float, perspective: float = 0.0,
                       shear: float = 0.0) -> np.ndarray:
@@ -93,7 +111,7 @@ def random_homography(rng: np.random.Generator, center: np.ndarray, out_size: in
 
 
 class HomographyPairs(torch.utils.data.Dataset):
-    """Deterministic pairs ``(image0, image1, H, mask0, mask1)`` from a list of gray images."""
+    """Deterministic pairs ``(image0, image1, H, mask0, mask1, corners0, corners1)`` of gray images."""
 
     def __init__(self, images: list[np.ndarray], crop: int = 192, seed: int = 0, length: int = 10**9,
                  max_rotation: float = 360.0, scale_range=(0.6, 1.5), base_scale=(0.4, 1.0)):
@@ -120,14 +138,17 @@ class HomographyPairs(torch.utils.data.Dataset):
                                shear=rng.uniform(-0.15, 0.15))
         size = (self.crop, self.crop)
         ones = np.ones_like(img, dtype=np.uint8)
-        views, masks = [], []
+        views, masks, corners = [], [], []
         for H in (H0, H1):
-            views.append(_photometric(cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR), rng))
-            masks.append(cv2.warpPerspective(ones, H, size, flags=cv2.INTER_NEAREST) > 0)
+            clean = cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR)
+            mask = cv2.warpPerspective(ones, H, size, flags=cv2.INTER_NEAREST) > 0
+            corners.append(corner_targets(clean, mask, self.crop * self.crop // 64))
+            views.append(_photometric(clean, rng))
+            masks.append(mask)
         H01 = H1 @ np.linalg.inv(H0)
-        return (torch.from_numpy(views[0])[None], torch.from_numpy(views[1])[None],
-                torch.from_numpy(H01 / H01[2, 2]).float(),
-                torch.from_numpy(masks[0])[None], torch.from_numpy(masks[1])[None])
+        t = lambda a: torch.from_numpy(a)[None]  # noqa: E731
+        return (t(views[0]), t(views[1]), torch.from_numpy(H01 / H01[2, 2]).float(),
+                t(masks[0]), t(masks[1]), t(corners[0]), t(corners[1]))
 
 
 def batch(dataset: HomographyPairs, step: int, batch_size: int):

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from ..models import MOFA, build_model, load_model, save_model
 from .data import HomographyPairs, batch, default_train_dirs, load_images
-from .losses import descriptor_loss, detector_losses, distillation_loss
+from .losses import descriptor_loss, detector_bce, detector_losses, distillation_loss
 
 STAGES = {
     # stage: (variant, distilled)
@@ -47,6 +47,8 @@ class TrainConfig:
     desc_loss: str = "infonce"
     lambda1: float = 1.0
     lambda2: float = 1.0
+    detector: str = "corners"  # or "r2d2"
+    w_det: float = 1.0
     w_rep: float = 1.0
     w_peak: float = 0.5
     teacher: str = ""  # weights of the trained base model (distilled stages)
@@ -95,14 +97,20 @@ class Trainer:
         return warm * 0.5 * (1 + math.cos(math.pi * min(step, self.cfg.iterations) / self.cfg.iterations))
 
     def losses(self, step: int) -> dict[str, torch.Tensor]:
-        img0, img1, H, m0, m1 = (t.to(self.device) for t in batch(self.data, step, self.cfg.batch_size))
+        img0, img1, H, m0, m1, c0, c1 = (t.to(self.device) for t in batch(self.data, step, self.cfg.batch_size))
         both = self.model.dense(torch.cat([img0, img1]))
         b = img0.shape[0]
         out0 = {k: v[:b] for k, v in both.items()}
         out1 = {k: v[b:] for k, v in both.items()}
         terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=self.cfg.desc_loss)}
         rep, peak = detector_losses(out0, out1, H, m0, m1)
-        terms["rep"], terms["peak"] = self.cfg.w_rep * rep, self.cfg.w_peak * peak
+        terms["rep"] = self.cfg.w_rep * rep
+        if self.cfg.detector == "corners":
+            terms["det"] = self.cfg.w_det * 0.5 * (detector_bce(out0, c0, m0) + detector_bce(out1, c1, m1))
+        elif self.cfg.detector == "r2d2":
+            terms["peak"] = self.cfg.w_peak * peak
+        else:
+            raise ValueError(f"unknown detector loss {self.cfg.detector!r}")
         if self.teacher is not None:
             with torch.no_grad():
                 t = self.teacher.dense(torch.cat([img0, img1]))

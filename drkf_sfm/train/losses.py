@@ -6,11 +6,13 @@ by the product of the two detection scores at each ground-truth correspondence,
 each correspondence against all others in the pair; it trains from scratch) or ``triplet``
 (D2-Net's hardest-in-batch margin loss; from scratch it tends to sit at the margin).
 
-The score weighting alone does not make keypoints repeatable or well localised, so the detector
-also gets R2D2's two self-supervised terms (Revaud et al. 2019): repeatability (cosine
-similarity of the two score maps over local windows, after warping one onto the other) and
-peakiness (local max minus local mean). They need no pseudo ground truth, cost two poolings, and
-act on the full-resolution map that the cell softmax of the detector head produces.
+The score weighting alone does not make keypoints repeatable or well localised. Two detector
+terms are available: ``corners`` (default), a per-pixel weighted binary cross-entropy towards
+Shi-Tomasi corners of each view (the XFeat approach of teaching the keypoint head a reliable
+detector, here a classical rotation-covariant one), and ``r2d2``, R2D2's self-supervised
+repeatability (cosine similarity of the two warped score maps over local windows) and peakiness
+terms. In our CPU budget r2d2 alone gave poorly repeatable keypoints (README, "Training"); the
+repeatability term is kept next to the corner term so the two views agree.
 
 L_dis (paper, "Knowledge Distillation"): mean L2 distance between student and teacher descriptor
 maps plus lambda1 times the local cross-entropy between the softmaxes over the 8x8 sub-pixels of
@@ -124,6 +126,13 @@ def detector_losses(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor
     for s in (s0, s1):
         peak = peak + 1 - (F.max_pool2d(s, window + 1, 1, window // 2) - F.avg_pool2d(s, window + 1, 1, window // 2)).mean()
     return rep, peak / 2
+
+
+def detector_bce(out: dict, target: torch.Tensor, mask: torch.Tensor, pos_weight: float = 20.0) -> torch.Tensor:
+    """Weighted BCE of the full-resolution score logits towards a corner map (B, 1, H, W)."""
+    w = torch.where(target > 0.5, torch.full_like(target, pos_weight), torch.ones_like(target))
+    loss = F.binary_cross_entropy_with_logits(out["logits"], target, weight=w * mask.float(), reduction="sum")
+    return loss / (w * mask.float()).sum().clamp(min=1)
 
 
 def distillation_loss(student: dict, teacher: dict, lambda1: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:

@@ -21,7 +21,7 @@ def dense_mnn_accuracy(model, images: list[np.ndarray], n_pairs: int = 32, crop:
     data = HomographyPairs(images, crop=crop, seed=seed, max_rotation=360.0 if rotated else 10.0)
     scores = []
     for i in range(n_pairs):
-        img0, img1, H, m0, m1 = (t[None] for t in data[i])
+        img0, img1, H, m0, m1 = (t[None] for t in data[i][:5])
         d0 = model.dense(img0)["descriptors"]
         d1 = model.dense(img1)["descriptors"]
         _, p1, valid = correspondences(H, m0, m1, d0.shape[-2:], img0.shape[-2:])
@@ -38,3 +38,31 @@ def dense_mnn_accuracy(model, images: list[np.ndarray], n_pairs: int = 32, crop:
         err = (g1[nn01] - p1[0][v]).norm(dim=1)
         scores.append(float((mutual & (err < threshold)).float().mean()))
     return float(np.mean(scores)) if scores else 0.0
+
+
+@torch.no_grad()
+def keypoint_mma(model, images: list[np.ndarray], n_pairs: int = 32, crop: int = 320,
+                 rotated: bool = True, seed: int = 1234, threshold: float = 3.0,
+                 max_keypoints: int = 512) -> float:
+    """MMA at ``threshold`` px of mutual-NN matches between extracted keypoints (the real use)."""
+    from .losses import warp_points
+
+    data = HomographyPairs(images, crop=crop, seed=seed, max_rotation=360.0 if rotated else 10.0)
+    scores = []
+    for i in range(n_pairs):
+        img0, img1, H, m0, m1 = (t[None] for t in data[i][:5])
+        k0 = model.extract(img0 * m0, max_keypoints=max_keypoints)
+        k1 = model.extract(img1 * m1, max_keypoints=max_keypoints)
+        if len(k0["keypoints"]) == 0 or len(k1["keypoints"]) == 0:
+            scores.append(0.0)
+            continue
+        sim = k0["descriptors"] @ k1["descriptors"].t()
+        nn01, nn10 = sim.argmax(1), sim.argmax(0)
+        mutual = nn10[nn01] == torch.arange(len(nn01))
+        if mutual.sum() == 0:
+            scores.append(0.0)
+            continue
+        proj = warp_points(H, k0["keypoints"][None])[0]
+        err = (proj[mutual] - k1["keypoints"][nn01[mutual]]).norm(dim=1)
+        scores.append(float((err < threshold).float().mean()))
+    return float(np.mean(scores))
