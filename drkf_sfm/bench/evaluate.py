@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import platform
+import re
 import time
 from collections import Counter
 from pathlib import Path
@@ -201,7 +202,8 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
             if groups:
                 entry["groups"] = groups
             split_info[split]["methods"][name] = entry
-            (output / f"pairs-{split}-{name}.json").write_text(json.dumps([p.to_dict() for p in acc.pairs]))
+            safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(name).stem if name.endswith(".pt") else name)
+            (output / f"pairs-{split}-{safe}.json").write_text(json.dumps([p.to_dict() for p in acc.pairs]))
         bar.close()
         # written after every method, so a long run that is stopped keeps what it finished
         _write_json(output / "results.json", results)
