@@ -100,6 +100,19 @@ def test_extractor_output_contract(name):
 
 
 @needs_data
+@pytest.mark.parametrize("name", ["xfeat", "aliked-n16rot", "disk"])
+def test_optional_peer_output_contract(name):
+    if not extractors.available_extractors()[name]:
+        pytest.skip(f"{name}: optional package not installed")
+    ex = extractors.get_extractor(name, max_keypoints=100, device="cpu")
+    out = ex(_small(size=(160, 128)))
+    n = len(out["keypoints"])
+    assert 0 < n <= 100 and out["descriptors"].shape == (n, ex.descriptor_dim)
+    assert out["keypoints"].dtype == np.float32 and out["scores"].shape == (n,)
+    np.testing.assert_allclose(np.linalg.norm(out["descriptors"], axis=1), 1, atol=1e-5)
+
+
+@needs_data
 def test_orb_l2_is_hamming():
     ex = extractors.get_extractor("orb", max_keypoints=50)
     img = _small()

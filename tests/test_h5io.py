@@ -183,3 +183,33 @@ def test_sigkill_mid_write_leaves_a_usable_file(tmp_path):
                 r = h5io.read_features(f, name)
                 assert r["descriptors"].shape == (128, 2000)
         assert not list(tmp_path.glob("*.corrupt-*"))
+
+
+def test_file_held_by_another_process_is_not_renamed(tmp_path):
+    path = tmp_path / "f.h5"
+    with h5io.open_output(path, "features", CONF) as f:
+        h5io.write_features(f, "a.jpg", _pred(2), (4, 4))
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time, h5py; "
+                               "f = h5py.File(sys.argv[1], 'a'); print('held', flush=True); "
+                               "time.sleep(30)", str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(UserError, match="open in another process"):
+            h5io.open_output(path, "features", CONF)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not list(tmp_path.glob("*.corrupt-*"))
+    assert h5io.list_names(path) == ["a.jpg"]
+
+
+def test_image_without_keypoints_round_trips(tmp_path):
+    path = tmp_path / "f.h5"
+    empty = {"keypoints": np.zeros((0, 2)), "scores": np.zeros(0), "descriptors": np.zeros((0, 128))}
+    with h5io.open_output(path, "features", CONF) as f:
+        h5io.write_features(f, "blank.png", empty, (64, 48))
+    r = h5io.read_features(path, "blank.png")
+    assert r["keypoints"].shape == (0, 2) and r["descriptors"].shape == (128, 0)
+    assert h5io.list_names(path) == ["blank.png"]
+    with pytest.raises(ValueError):
+        h5io.write_features(path, "bad.png", {**empty, "descriptors": np.zeros((3, 128))}, (1, 1))

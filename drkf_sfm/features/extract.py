@@ -121,7 +121,10 @@ def _extract_one(extractor, f, image_dir: Path, name: str, resize_max: int | Non
         return False
     pred = extractor(small)
     pred["keypoints"] = rescale_keypoints(pred["keypoints"], (w, h), (sw, sh))
+    mean_scale = float(np.mean([w / sw, h / sh]))
+    if "scales" in pred:  # as hloc: feature sizes grow with the mean factor
+        pred["scales"] = np.asarray(pred["scales"], np.float32) * mean_scale
     # hloc's triangulation noise: detector noise (1 px) times the mean resize factor.
-    uncertainty = float(np.mean([w / sw, h / sh]))
+    uncertainty = mean_scale
     h5io.write_features(f, name, pred, (w, h), uncertainty=uncertainty)
     return True

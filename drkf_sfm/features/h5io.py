@@ -226,7 +226,9 @@ def write_features(file_or_path: H5Like, name: str, pred: dict, image_size, *,
     try:
         kp = np.asarray(pred["keypoints"], np.float32).reshape(-1, 2)
         n = len(kp)
-        desc = np.asarray(pred["descriptors"], np.float32).reshape(n, -1)
+        desc = np.asarray(pred["descriptors"], np.float32)
+        if desc.ndim != 2 or len(desc) != n:
+            raise ValueError(f"descriptors must be (N={n}, D), got {desc.shape}")
         scores = np.asarray(pred.get("scores", np.zeros(n)), np.float32).reshape(n)
         g = _replace_group(f, name)
         d = g.create_dataset("keypoints", data=kp)
