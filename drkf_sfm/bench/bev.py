@@ -265,6 +265,16 @@ class Candidate:
     covisible: int
 
 
+def _is_pinhole(cam: pycolmap.Camera, K: np.ndarray) -> bool:
+    """True if the camera projects like ``K`` alone (PINHOLE, or a model with zero distortion,
+    which the undistorter copies unchanged)."""
+    g = np.linspace(-0.6, 0.6, 5)
+    rays = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    rays = np.c_[rays * [cam.width / K[0, 0], cam.height / K[1, 1]], np.ones(len(rays))]
+    uv = rays @ K.T
+    return bool(np.allclose(cam.img_from_cam(rays), uv[:, :2] / uv[:, 2:], atol=1e-6))
+
+
 def views_from_reconstruction(rec: pycolmap.Reconstruction) -> dict[str, View]:
     """Registered images of a PINHOLE (undistorted) model as ``View``s, K in (0, 0) pixels."""
     views = {}
@@ -272,10 +282,10 @@ def views_from_reconstruction(rec: pycolmap.Reconstruction) -> dict[str, View]:
         if not im.has_pose:
             continue
         cam = rec.cameras[im.camera_id]
-        if cam.model.name != "PINHOLE":
-            raise UserError(f"camera of {im.name} is {cam.model.name}; expected the PINHOLE "
-                            "model of an undistorted reconstruction")
         K = np.array(cam.calibration_matrix(), np.float64)
+        if not _is_pinhole(cam, K):
+            raise UserError(f"camera of {im.name} ({cam.model.name}) has distortion; expected "
+                            "an undistorted reconstruction")
         K[0, 2] -= 0.5  # COLMAP puts the top-left pixel centre at (0.5, 0.5)
         K[1, 2] -= 0.5
         T = im.cam_from_world()
@@ -299,7 +309,7 @@ def candidate_pairs(views: Mapping[str, View], min_dist: float = 20.0, max_dist:
         for b in names[i + 1:]:
             vb = views[b]
             d = float(np.linalg.norm(va.center - vb.center))
-            if not min_dist <= d <= max_dist:
+            if not min_dist - 1e-9 <= d <= max_dist + 1e-9:  # inclusive, despite rounding
                 continue
             shared = len(va.point_ids & vb.point_ids)
             if shared < min_covisible:
@@ -518,6 +528,8 @@ def _undistort(model_dir: Path, image_dir: Path, out_dir: Path) -> pycolmap.Reco
     shutil.rmtree(out_dir, ignore_errors=True)
     out_dir.mkdir(parents=True)
     logger.info("[undistort] pictures -> PINHOLE (pycolmap.undistort_images)")
+    from ..sfm.database import set_colmap_verbosity
+    set_colmap_verbosity(False)
     pycolmap.undistort_images(str(out_dir), str(model_dir), str(image_dir), num_threads=2)
     for junk in ("stereo", "run-colmap-geometric.sh", "run-colmap-photometric.sh"):
         p = out_dir / junk
