@@ -1,8 +1,9 @@
 """Extraction stage: an image folder -> features.h5 (hloc layout, see ``h5io``).
 
 Images are resized (INTER_AREA) so the long side is at most ``resize_max`` before the
-extractor sees them, which bounds memory for 12000x9000 frames; keypoints are then mapped back
-to original pixels. The stage resumes: images already complete in the file are skipped.
+extractor sees them; large JPEGs are already decoded at 1/2-1/8 size by libjpeg
+(``images.read_image_reduced``), which bounds memory for 12000x9000 frames. Keypoints are then
+mapped back to original pixels. The stage resumes: images already complete in the file are skipped.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from ..errors import UserError
 from . import h5io
 from .confs import identity, make_conf
 from .extractors import check_extractor, get_extractor
-from .images import ImageReadError, list_images, read_image
+from .images import ImageReadError, list_images, read_image_reduced
 
 logger = logging.getLogger(__name__)
 
@@ -107,13 +108,12 @@ class _Lazy:
 
 def _extract_one(extractor, f, image_dir: Path, name: str, resize_max: int | None) -> bool:
     try:
-        image = read_image(image_dir / name)
+        image, (w, h) = read_image_reduced(image_dir / name, resize_max)
     except ImageReadError as e:
         logger.warning(f"warning: skipping {name}: {e.reason}")
         return False
-    h, w = image.shape
     small = resize_image(image, resize_max)
-    del image  # the full-resolution frame can be >100 MB
+    del image  # the decoded frame can still be tens of MB
     sh, sw = small.shape
     if min(sh, sw) < MIN_SIDE:
         logger.warning(f"warning: skipping {name}: {w}x{h} px is smaller than "
