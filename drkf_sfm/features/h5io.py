@@ -67,6 +67,21 @@ def names_to_pair_old(a: str, b: str) -> str:
     return names_to_pair(a, b, separator="_")
 
 
+def key_collisions(names) -> dict[str, str]:
+    """Names whose pair-key form (``/`` -> ``-``) equals that of an earlier name (sorted order).
+
+    ``x/y.jpg`` and ``x-y.jpg`` would share matches.h5 groups, so the later one's pairs must be
+    left out. Returns {later name: the name it collides with}.
+    """
+    first: dict[str, str] = {}
+    out = {}
+    for n in sorted(set(names)):
+        kept = first.setdefault(n.replace("/", "-"), n)
+        if kept != n:
+            out[n] = kept
+    return out
+
+
 # ---------------------------------------------------------------- opening for writing
 
 def check_output_path(path: str | Path) -> Path:

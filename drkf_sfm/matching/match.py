@@ -102,10 +102,14 @@ def main(feature_path: Path, pairs_path: Path, match_path: Path, ratio: float | 
     conf = identity(matcher_conf(feature_path, ratio, max_distance))
     with h5io.open_input(feature_path) as ff, h5io.open_output(match_path, "matches", conf, overwrite) as mf:
         have = set(h5io.list_names(ff))
+        clash = h5io.key_collisions(n for p in pairs for n in p)
+        for n, other in clash.items():
+            logger.warning(f"warning: skipping the pairs of {n}: its matches.h5 key is the one "
+                           f"of {other} ('/' is stored as '-'); rename one of them")
         todo, seen, missing = [], set(), set()
         for a, b in pairs:
             key = (a, b) if a <= b else (b, a)
-            if a == b or key in seen:
+            if a == b or key in seen or a in clash or b in clash:
                 continue
             seen.add(key)
             if a not in have or b not in have:

@@ -1,7 +1,9 @@
 """Which image pairs to match: exhaustive, sequential, or GPS nearest neighbours.
 
 Pairs files are hloc's plain text: one pair per line, two image names (relative to the image
-folder) separated by whitespace. Pairs are returned as (a, b) with a before b in the name
+folder) separated by whitespace. A name that hloc's format cannot hold (whitespace, quotes,
+backslashes) is written shell-quoted (``'IMG 0001.jpg'``) and read back with ``shlex``; every
+other name is written as is, so ordinary files stay hloc-readable. Pairs are returned as (a, b) with a before b in the name
 order given, without duplicates or self-pairs.
 """
 
@@ -10,6 +12,8 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +28,10 @@ STRATEGIES = ("gps", "exhaustive", "sequential")
 EXHAUSTIVE_FALLBACK_MAX = 100  # above this, images without GPS fall back to sequential pairs
 
 Pair = tuple[str, str]
+
+# Names with these characters are quoted in pairs files; a line holding a quote is parsed
+# with shlex (only safe because every name with a backslash or quote is itself quoted).
+_NEEDS_QUOTES = re.compile(r"[\s'\"\\]")
 
 
 def exhaustive(names: list[str]) -> list[Pair]:
@@ -131,18 +139,39 @@ def from_gps(image_dir: Path, names: list[str], num_neighbors: int | None = 20,
     return [(names[i], names[j]) for i, j in sorted(idx)]
 
 
-def write_pairs(pairs: list[Pair], path: Path) -> Path:
-    """Write a pairs file (one ``a b`` per line), atomically."""
+def _quote(name: str) -> str:
+    return shlex.quote(name) if _NEEDS_QUOTES.search(name) else name
+
+
+def write_pairs(pairs: list[Pair], path: Path, quote_special: bool = False) -> Path:
+    """Write a pairs file (one ``a b`` per line), atomically.
+
+    Strict hloc format by default: a name with whitespace is a ``UserError``. With
+    ``quote_special`` (what the ``pairs`` stage uses) such names are shell-quoted instead;
+    ``read_pairs`` reads both.
+    """
     path = check_output_path(path)
     for a, b in pairs:
         for name in (a, b):
-            if not name or any(c.isspace() for c in name):
-                raise UserError(f"image name {name!r} contains whitespace; pairs files cannot hold it")
+            if not name or "\n" in name or "\r" in name:
+                raise UserError(f"image name {name!r} cannot be written to a pairs file")
+            if not quote_special and _NEEDS_QUOTES.search(name):
+                raise UserError(f"image name {name!r} contains whitespace or quotes; hloc pairs "
+                                "files cannot hold it")
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", encoding="utf-8") as f:
-        f.writelines(f"{a} {b}\n" for a, b in pairs)
+        f.writelines(f"{_quote(a)} {_quote(b)}\n" for a, b in pairs)
     os.replace(tmp, path)
     return path
+
+
+def _split(line: str) -> list[str]:
+    if "'" in line or '"' in line:
+        try:
+            return shlex.split(line, comments=False, posix=True)
+        except ValueError:  # an unbalanced quote in a foreign file: plain split
+            pass
+    return line.split()
 
 
 def read_pairs(path: Path) -> list[Pair]:
@@ -153,8 +182,8 @@ def read_pairs(path: Path) -> list[Pair]:
     pairs = []
     with open(path, encoding="utf-8") as f:
         for lineno, line in enumerate(f, 1):
-            parts = line.split()
-            if not parts or parts[0].startswith("#"):
+            parts = _split(line)
+            if not parts or line.lstrip().startswith("#"):
                 continue
             if len(parts) < 2:
                 raise UserError(f"{path}:{lineno}: expected two image names, got {line.strip()!r}")
@@ -164,9 +193,10 @@ def read_pairs(path: Path) -> list[Pair]:
 
 def main(image_dir: Path, output: Path, strategy: str = "gps", num_neighbors: int | None = 20,
          radius_m: float | None = None, overlap: int = 10,
-         image_list: list[str] | None = None) -> Path:
+         image_list: list[str] | None = None, gps: dict | None = None) -> Path:
     """Write the pairs of the images in ``image_dir`` (or ``image_list``, names relative to
-    it, in that order) chosen by ``strategy`` to ``output``."""
+    it, in that order) chosen by ``strategy`` to ``output``. ``gps``: precomputed positions
+    (name -> (lat, lon, alt) or None) for the ``gps`` strategy, else read from EXIF."""
     if strategy not in STRATEGIES:
         raise UserError(f"unknown pair strategy {strategy!r}; choose from {', '.join(STRATEGIES)}")
     names = list_images(image_dir) if image_list is None else list(dict.fromkeys(image_list))
@@ -178,7 +208,7 @@ def main(image_dir: Path, output: Path, strategy: str = "gps", num_neighbors: in
     elif strategy == "sequential":
         pairs = sequential(names, overlap)
     else:
-        pairs = from_gps(image_dir, names, num_neighbors, radius_m, overlap=overlap)
-    write_pairs(pairs, output)
+        pairs = from_gps(image_dir, names, num_neighbors, radius_m, overlap=overlap, gps=gps)
+    write_pairs(pairs, output, quote_special=True)
     logger.info(f"{len(pairs)} {strategy} pairs of {len(names)} images -> {output}")
     return Path(output)
