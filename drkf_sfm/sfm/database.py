@@ -102,7 +102,10 @@ def import_features(image_dir: str | Path, database_path: str | Path,
     if not names:
         raise UserError(f"{feature_path} holds no features")
 
-    priors = {n: exif.camera_prior(image_dir / n, camera_model) for n in names}
+    priors = _camera_priors(image_dir, names, feature_path, camera_model)
+    names = [n for n in names if n in priors]
+    if not names:
+        raise UserError(f"none of the images of {feature_path} can be imported")
     group = _group_cameras(priors, camera_mode)
     if gps is None:
         gps = {n: exif.read_gps(image_dir / n) for n in names}
@@ -179,11 +182,39 @@ def import_features(image_dir: str | Path, database_path: str | Path,
     return database_path
 
 
+def _camera_priors(image_dir: Path, names: Sequence[str], feature_path: str | Path,
+                   camera_model: str) -> dict[str, exif.CameraPrior]:
+    """EXIF camera priors of the images whose COLMAP size is the size features were made at.
+
+    Extraction and COLMAP both use the raw (EXIF-orientation-ignored) pixel grid; an image
+    that pycolmap cannot read, or reads with another size (e.g. a file replaced after
+    extraction), is left out with a warning rather than imported with misplaced keypoints.
+    """
+    out: dict[str, exif.CameraPrior] = {}
+    with h5io.open_input(Path(feature_path)) as f:
+        for n in names:
+            try:
+                p = exif.camera_prior(image_dir / n, camera_model)
+            except (ValueError, RuntimeError) as e:
+                logger.warning("warning: skipping %s: COLMAP cannot read it (%s)", n,
+                               str(e).splitlines()[0][:120])
+                continue
+            size = f[n]["image_size"][()] if "image_size" in f[n] else None
+            if size is not None and (p.width, p.height) != (int(size[0]), int(size[1])):
+                logger.warning("warning: skipping %s: COLMAP reads it as %dx%d but its features "
+                               "were extracted at %dx%d (file changed? re-run extract with "
+                               "--overwrite)", n, p.width, p.height, int(size[0]), int(size[1]))
+                continue
+            out[n] = p
+    return out
+
+
 def _unique_pairs(pairs: Sequence[tuple[str, str]], names: set[str]) -> list[tuple[str, str]]:
     """Drop self pairs, reversed duplicates and pairs naming images without features."""
     seen, out, unknown = set(), [], 0
+    clash = h5io.key_collisions(names)  # their matches.h5 groups belong to another image
     for a, b in pairs:
-        if a == b:
+        if a == b or a in clash or b in clash:
             continue
         if a not in names or b not in names:
             unknown += 1

@@ -27,6 +27,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import UserError
+from ..features import h5io
 from . import database, exif, georef, mapping, report
 
 logger = logging.getLogger(__name__)
@@ -247,14 +248,39 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
     state.data["settings"] = settings
     timer = _Timer()
 
+    # 1. features. Unreadable or too small photos are skipped there with a warning each.
+    key = _digest(names, settings["features"], max_keypoints, resize_max)
+    if state.done("extract", key) and feature_path.is_file():
+        timer.skip("extract")
+    else:
+        logger.info("[extract] %s features of %d images", features, len(names))
+        with timer.stage("extract"):
+            extract.main(features, image_dir, feature_path, image_list=names,
+                         resize_max=resize_max, max_keypoints=max_keypoints, device=device,
+                         overwrite=overwrite)
+        state.mark("extract", key)
+    # Later stages only see photos with features: one broken file must neither stop the run
+    # nor (having no GPS) switch hundreds of photos to exhaustive pairs.
+    have = set(h5io.list_names(feature_path))
+    usable = [n for n in names if n in have]
+    if len(usable) < len(names):
+        logger.warning("%d of %d images have no features and are left out (e.g. %s)",
+                       len(names) - len(usable), len(names),
+                       next(n for n in names if n not in have))
+    if len(usable) < 2:
+        raise UserError(f"only {len(usable)} of {len(names)} images in {image_dir} could be "
+                        "read; a reconstruction needs at least 2")
+
     # GPS decides the pairing and whether priors and geo-registration are possible.
-    gps = {n: exif.read_gps(image_dir / n) for n in names}
-    with_gps = [n for n in names if gps[n] is not None]
-    if len(with_gps) < len(names):
-        logger.warning("%d of %d images have no GPS in EXIF%s", len(names) - len(with_gps),
-                       len(names), " (e.g. %s)" % next(n for n in names if gps[n] is None))
-    if pairs == "gps" and len(with_gps) < len(names):
-        pairs = "exhaustive" if len(names) <= MAX_EXHAUSTIVE else "sequential"
+    gps = {n: exif.read_gps(image_dir / n) if n in have else None for n in names}
+    with_gps = [n for n in usable if gps[n] is not None]
+    if len(with_gps) < len(usable):
+        logger.warning("%d of %d images have no GPS in EXIF%s", len(usable) - len(with_gps),
+                       len(usable), " (e.g. %s)" % next(n for n in usable if gps[n] is None))
+    # With GPS on at least two photos the GPS strategy pairs the others itself
+    # (pairs.from_gps: exhaustively or sequentially), so one photo without a fix costs little.
+    if pairs == "gps" and len(with_gps) < 2:
+        pairs = "exhaustive" if len(usable) <= MAX_EXHAUSTIVE else "sequential"
         logger.warning("Falling back to %s pairs.", pairs)
     priors = use_priors and len(with_gps) >= 3
     if priors:
@@ -268,26 +294,15 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
     elif use_priors and with_gps:
         logger.warning("Fewer than 3 images with GPS: no priors, no geo-registration.")
 
-    # 1. features
-    key = _digest(names, settings["features"], max_keypoints, resize_max)
-    if state.done("extract", key) and feature_path.is_file():
-        timer.skip("extract")
-    else:
-        logger.info("[extract] %s features of %d images", features, len(names))
-        with timer.stage("extract"):
-            extract.main(features, image_dir, feature_path, image_list=names,
-                         resize_max=resize_max, max_keypoints=max_keypoints, device=device,
-                         overwrite=overwrite)
-        state.mark("extract", key)
-
     # 2. pairs
-    key = _digest(names, pairs, num_neighbors)
+    key = _digest(usable, pairs, num_neighbors)
     if state.done("pairs", key) and pairs_path.is_file():
         timer.skip("pairs")
     else:
         logger.info("[pairs] %s pairs", pairs)
         with timer.stage("pairs"):
-            pairs_mod.main(image_dir, pairs_path, strategy=pairs, num_neighbors=num_neighbors)
+            pairs_mod.main(image_dir, pairs_path, strategy=pairs, num_neighbors=num_neighbors,
+                           image_list=usable, gps=gps)
         state.mark("pairs", key)
 
     # 3. matches
