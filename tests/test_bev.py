@@ -481,3 +481,29 @@ def test_cli_registers_commands(tmp_path):
     assert args.features == "sift,orb" and callable(args.func)
     assert main(["bev-eval", str(tmp_path / "nothing"), "--output", str(tmp_path / "r")]) == 2
     assert main(["bev-build", str(tmp_path / "none"), "--output", str(tmp_path / "o")]) == 2
+
+
+CALITERRA = Path("/work/shared/datasets/caliterra/images")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra survey not available")
+def test_end_to_end_on_caliterra_subset(tmp_path):
+    """Real SfM (sift, reduced size) on 8 photos of two strips, build with roll, evaluate (~30 s)."""
+    pytest.importorskip("drkf_sfm.matching.match")
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in (9366, 9367, 9368, 9369, 9376, 9377, 9378, 9379):  # two strips flown in opposite directions
+        (images / f"IMG_{i}.jpg").symlink_to(CALITERRA / f"IMG_{i}.jpg")
+    opts = bev.BuildOptions(pairs_per_bin=2, bin_deg=45, synthetic_roll=True, max_keypoints=2048,
+                            resize_max=800)
+    data = bev.build(images, tmp_path / "bev", opts)
+    meta = data["meta"]
+    assert meta["num_registered_images"] >= 6 and meta["origin"]["lat"] == pytest.approx(30.17, abs=0.01)
+    assert meta["counts_per_bin"] == {bev.bin_label(k, 45): 2 for k in range(8)}
+    for name, e in data["images"].items():
+        assert (tmp_path / "bev" / e["file"]).is_file() and (tmp_path / "bev" / e["depth"]).is_file()
+        assert (bev.load_depth(tmp_path / "bev" / e["depth"]) > 0).sum() > 50
+    res = bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res", max_keypoints=1024, max_pairs=6,
+                       progress=False, num_pictures=1)
+    assert res["sift"]["n_pairs"] == 6 and res["sift"]["maa_rot"] > 0.3
