@@ -66,6 +66,7 @@ def read_gps(image_dir: Path, names: list[str]) -> dict[str, tuple[float, float,
             continue
         lat, lon, alt = bitmap.exif_latitude(), bitmap.exif_longitude(), bitmap.exif_altitude()
         ok = lat is not None and lon is not None and math.isfinite(lat) and math.isfinite(lon)
+        ok = ok and not (lat == 0.0 and lon == 0.0)  # cameras without a fix write zeros
         out[name] = (float(lat), float(lon), None if alt is None else float(alt)) if ok else None
     return out
 
