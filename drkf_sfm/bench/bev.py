@@ -907,6 +907,11 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
         results: dict[str, Any] = json.loads(results_path.read_text())
     except (OSError, ValueError):
         results = {}
+    # earlier methods are kept only when they were scored on this very bev.json
+    stale = [m for m, e in results.items() if e.get("bev_sha1") != bev_digest]
+    if stale:
+        print(f"dropping results of {', '.join(stale)} from {results_path}: made on another bev.json")
+        results = {m: e for m, e in results.items() if m not in stale}
     pictures = set(picture_pairs(pairs, num_pictures))
     sizes: dict[str, tuple[int, int]] = {}
 
