@@ -593,7 +593,7 @@ def build(image_dir: str | Path, output: str | Path, options: BuildOptions | Non
     # real images: camera, undistorted picture, sparse depth
     images: dict[str, dict] = {}
     for name, v in sorted(views.items()):
-        depth_rel = f"depth/{Path(name).with_suffix('').as_posix()}.npz"
+        depth_rel = f"depth/{name}.npz"  # full name: a.jpg and a.png never collide
         save_depth(output / depth_rel, sparse_depth(v.K, v.R, v.t, v.width, v.height,
                                                     _points_of(und, v)))
         images[name] = image_entry(v.K, v.R, v.t, f"undistorted/images/{name}", depth_rel)
@@ -625,7 +625,7 @@ def build(image_dir: str | Path, output: str | Path, options: BuildOptions | Non
                     img = read_image(output / images[src.name]["file"])
                     path.parent.mkdir(parents=True, exist_ok=True)
                     cv2.imwrite(str(path), roll_image(img, A, size))
-                depth_rel = f"depth/{Path(name).with_suffix('').as_posix()}.npz"
+                depth_rel = f"depth/{name}.npz"  # full name: a.jpg and a.png never collide
                 save_depth(output / depth_rel,
                            sparse_depth(K2, R2, t2, size[0], size[1], _points_of(und, src)))
                 images[name] = image_entry(K2, R2, t2, name, depth_rel)
