@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from ..models import MOFA, build_model, load_model, save_model
+from ..models import MOFA, RKFConv2d, build_model, load_model, save_model
 from .data import HomographyPairs, batch, default_train_dirs, load_images
 from .losses import descriptor_loss, detector_bce, detector_losses, distillation_loss
 
@@ -76,7 +76,7 @@ class Trainer:
         extra = {"fusion": cfg.fusion, "fusion_init": cfg.fusion_init} if variant == "rkf" else {}
         self.model = build_model(variant, n_rot=cfg.n_rot, **extra).to(self.device).train()
         if cfg.init:
-            self.model.load_state_dict(load_model(cfg.init).state_dict(), strict=False)
+            self._init_from(cfg.init)
         self.teacher = None
         if self.distilled:
             if not cfg.teacher:
@@ -92,6 +92,20 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self._lr_factor)
         self.step_idx = 0
 
+    def _init_from(self, weights: str) -> None:
+        """Start from trained (deployed) weights. RKF layers get branch weights (1, 0, ..., 0), so
+        the student starts as exactly that network and learns the rotated branches from there."""
+        missing, unexpected = self.model.load_state_dict(load_model(weights).state_dict(), strict=False)
+        if unexpected or any(not k.endswith("branch_weight") for k in missing):
+            raise ValueError(f"{weights} does not fit stage {self.cfg.stage}: {missing or unexpected}")
+        with torch.no_grad():
+            for m in self.model.modules():
+                if isinstance(m, RKFConv2d) and m.branch_weight is not None:
+                    m.branch_weight.zero_()
+                    m.branch_weight[:, 0] = 1.0
+                elif isinstance(m, RKFConv2d):
+                    raise ValueError("--init needs learned fusion: sum fusion cannot represent a plain kernel")
+
     def _lr_factor(self, step: int) -> float:
         warm = min(1.0, (step + 1) / 100)  # short warm-up: BN statistics settle first
         return warm * 0.5 * (1 + math.cos(math.pi * min(step, self.cfg.iterations) / self.cfg.iterations))
@@ -102,7 +116,8 @@ class Trainer:
         b = img0.shape[0]
         out0 = {k: v[:b] for k, v in both.items()}
         out1 = {k: v[b:] for k, v in both.items()}
-        terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=self.cfg.desc_loss)}
+        terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=self.cfg.desc_loss,
+                                         detach_scores=self.cfg.detector == "corners")}
         rep, peak = detector_losses(out0, out1, H, m0, m1)
         terms["rep"] = self.cfg.w_rep * rep
         if self.cfg.detector == "corners":

@@ -62,8 +62,14 @@ def correspondences(H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor, g
 
 def descriptor_loss(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor,
                     kind: str = "infonce", temperature: float = 0.05, margin: float = 1.0,
-                    safe_radius: float = 12.0, score_weighting: bool = True) -> torch.Tensor:
-    """Score-weighted ranking loss over ground-truth correspondences (see module docstring)."""
+                    safe_radius: float = 12.0, score_weighting: bool = True,
+                    detach_scores: bool = False) -> torch.Tensor:
+    """Score-weighted ranking loss over ground-truth correspondences (see module docstring).
+
+    ``detach_scores`` keeps the weighting but stops its gradient into the detector: with an
+    explicit detector target, D2-Net's weighting gradient (raise scores wherever matching is
+    easy) fights that target and measurably undid it in our runs.
+    """
     d0, d1 = out0["descriptors"], out1["descriptors"]
     image_hw = out0["scores"].shape[-2:]
     p0, p1, valid = correspondences(H, mask0, mask1, d0.shape[-2:], image_hw)
@@ -97,6 +103,8 @@ def descriptor_loss(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor
             raise ValueError(f"unknown descriptor loss {kind!r}")
         if score_weighting:
             w = s0[i][v] * s1[i][v]
+            if detach_scores:
+                w = w.detach()
             losses.append((w / w.sum().clamp(min=1e-8) * per).sum())
         else:
             losses.append(per.mean())
