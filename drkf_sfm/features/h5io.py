@@ -89,6 +89,9 @@ def check_output_path(path: str | Path) -> Path:
     path = Path(path)
     if path.is_dir():
         raise UserError(f"output {path} is a folder, not a file")
+    blocker = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+    if blocker is not None:
+        raise UserError(f"cannot create the folder of output {path}: {blocker} is a file")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
