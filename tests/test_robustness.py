@@ -448,3 +448,26 @@ def test_same_inputs_give_identical_files_and_a_reproducible_model(strip_dir, tm
     (ia, pa, xa), (ib, pb, xb) = results
     assert ia == ib >= 4 and pa == pb > 50
     np.testing.assert_allclose(xa, xb, atol=1e-6)
+
+
+def test_reconstruct_goes_on_past_broken_files(strip_dir, tmp_path, caplog):
+    """A zero-byte and a text 'photo' among good ones: left out, GPS pairing kept, model built."""
+    d = tmp_path / "images"
+    d.mkdir()
+    for n in STRIP[:5]:
+        shutil.copy(strip_dir / n, d / n)
+    (d / "IMG_0000.jpg").write_bytes(b"")
+    (d / "IMG_0001.jpg").write_text("oops")
+    with caplog.at_level(logging.WARNING):
+        rc = _run(["reconstruct", d, "-o", tmp_path / "out", "--features", "sift",
+                   "--max-keypoints", "512", "--resize-max", "400", "--num-neighbors", "2"])
+    assert rc == 0
+    msgs = _warnings(caplog)
+    assert any("IMG_0000.jpg" in m and "empty file" in m for m in msgs)
+    assert any("2 of 7 images have no features" in m for m in msgs)
+    assert not any("Falling back" in m for m in msgs)
+    text = (tmp_path / "out" / "pairs.txt").read_text()
+    assert "IMG_0000" not in text and "IMG_0001" not in text
+    assert len(text.splitlines()) < 10                    # GPS neighbours, not exhaustive
+    with pycolmap.Database.open(str(tmp_path / "out" / "database.db")) as db:
+        assert db.num_images() == 5
