@@ -1,4 +1,4 @@
-"""DiverseBEV on a GPS-tagged survey: build the pairs (real, and with synthetic roll), evaluate pose mAA.
+"""DiverseBEV on a GPS-tagged survey: build pairs (real, and synthetic roll), evaluate pose mAA.
 
     python pipelines/bench_bev.py [--images DIR] [--output outputs/bench_bev] [--features sift,orb]
                                   [--splits real,roll] [--max-pairs N]

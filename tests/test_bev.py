@@ -70,7 +70,8 @@ def test_inplane_angle_robust_to_tilt_and_world_frame():
         R1, _ = nadir_camera(10.0 + yaw, [30, 0, 60], tilt=np.r_[rng.normal(0, 3, 2), 0.0])
         a = bev.inplane_angle_deg(R0, R1)
         assert 0 <= a < 360
-        assert min(abs(a - yaw), 360 - abs(a - yaw)) < 1.5  # tilt (not roll) of a few degrees: second order
+        # a tilt (not a roll) of a few degrees changes the angle only to second order
+        assert min(abs(a - yaw), 360 - abs(a - yaw)) < 1.5
         W = pycolmap.Rotation3d(rng.normal(0, 1, 3)).matrix()  # any world frame
         assert bev.inplane_angle_deg(R0 @ W, R1 @ W) == pytest.approx(a, abs=1e-9)
 
@@ -224,7 +225,8 @@ def test_depth_file_round_trip(tmp_path):
     d[2, 3] = 42.5
     bev.save_depth(tmp_path / "x" / "d.npz", d)
     np.testing.assert_array_equal(bev.load_depth(tmp_path / "x" / "d.npz"), d)
-    assert bev.depth_at(d, np.array([[3.0, 2.0], [5.0, 2.0], [0.0, 0.0]]), radius=2.5).tolist()[:2] == [42.5, 42.5]
+    got = bev.depth_at(d, np.array([[3.0, 2.0], [5.0, 2.0], [0.0, 0.0]]), radius=2.5)
+    assert got[:2].tolist() == [42.5, 42.5] and np.isnan(got[2])
     assert np.isnan(bev.depth_at(d, np.array([[0.0, 0.0]]), radius=2.5)).all()
 
 
@@ -237,7 +239,8 @@ def test_pose_errors_of_known_size():
     t = np.array([30.0, 0, 0])
     for deg in (0.0, 2.0, 90.0):
         est = bev.rotz(deg) @ t / 7.0  # any scale: only the direction counts
-        assert pose.translation_error_m(t, est) == pytest.approx(2 * 30 * math.sin(math.radians(deg) / 2), abs=1e-9)
+        chord = 2 * 30 * math.sin(math.radians(deg) / 2)
+        assert pose.translation_error_m(t, est) == pytest.approx(chord, abs=1e-9)
     assert pose.translation_error_m(t, np.zeros(3)) == math.inf
     assert pose.pose_errors(R, t, None) == (math.inf, math.inf)
 
@@ -493,13 +496,15 @@ def test_end_to_end_on_caliterra_subset(tmp_path):
     pytest.importorskip("drkf_sfm.matching.match")
     images = tmp_path / "images"
     images.mkdir()
-    for i in (9366, 9367, 9368, 9369, 9376, 9377, 9378, 9379):  # two strips flown in opposite directions
+    # two strips flown in opposite directions
+    for i in (9366, 9367, 9368, 9369, 9376, 9377, 9378, 9379):
         (images / f"IMG_{i}.jpg").symlink_to(CALITERRA / f"IMG_{i}.jpg")
     opts = bev.BuildOptions(pairs_per_bin=2, bin_deg=45, synthetic_roll=True, max_keypoints=2048,
                             resize_max=800)
     data = bev.build(images, tmp_path / "bev", opts)
     meta = data["meta"]
-    assert meta["num_registered_images"] >= 6 and meta["origin"]["lat"] == pytest.approx(30.17, abs=0.01)
+    assert meta["num_registered_images"] >= 6
+    assert meta["origin"]["lat"] == pytest.approx(30.17, abs=0.01)
     assert meta["counts_per_bin"] == {bev.bin_label(k, 45): 2 for k in range(8)}
     for name, e in data["images"].items():
         assert (tmp_path / "bev" / e["file"]).is_file() and (tmp_path / "bev" / e["depth"]).is_file()

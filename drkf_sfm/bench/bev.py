@@ -133,7 +133,8 @@ def project(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray
 
 
 def roll_camera(K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int,
-                phi_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int], np.ndarray]:
+                phi_deg: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int], np.ndarray]:
     """The camera of a picture rolled by ``phi_deg`` about its principal point.
 
     Returns K' (principal point moved to the expanded canvas), R' = Rz R, t' = Rz t, the
@@ -828,8 +829,11 @@ def picture_pairs(pairs: Sequence[Mapping[str, Any]], count: int = 4) -> list[in
     picked: list[int] = []
     for k in range(count):
         target = k * 360.0 / max(count, 1)
-        order = sorted(range(len(pairs)), key=lambda i: (
-            min(abs(pairs[i]["rotation_deg"] - target), 360 - abs(pairs[i]["rotation_deg"] - target)), i))
+        def gap(i: int) -> tuple[float, int]:
+            d = abs(pairs[i]["rotation_deg"] - target)
+            return min(d, 360 - d), i
+
+        order = sorted(range(len(pairs)), key=gap)
         for i in order:
             if i not in picked:
                 picked.append(i)
@@ -952,8 +956,8 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
             "time_per_image_s": round(float(np.mean(cache.times)), 4) if cache.times else None,
             "bev": str(root / BEV_JSON), "bev_sha1": bev_digest,
             "settings": {"max_keypoints": max_keypoints, "matcher": "mutual_nn",
-                         "ransac": f"pycolmap.estimate_essential_matrix, {pose.RANSAC_MAX_ERROR_PX} px, "
-                                   f"seed {pose.RANSAC_SEED}",
+                         "ransac": "pycolmap.estimate_essential_matrix, "
+                                   f"{pose.RANSAC_MAX_ERROR_PX} px, seed {pose.RANSAC_SEED}",
                          "correct_px": CORRECT_PX, "depth_radius_px": DEPTH_RADIUS_PX,
                          "max_pairs": max_pairs},
         })
@@ -976,7 +980,8 @@ def markdown_table(results: Mapping[str, Mapping[str, Any]]) -> str:
             "|---|---|---|---|---|---|---|---|"]
     for m, e in results.items():
         rows.append(f"| {m} | {e['maa_rot']:.3f} | {e['maa_trans']:.3f} | {e['maa_both']:.3f} | "
-                    f"{e['n_pairs']} | {e['failed']} | {e['mean_matches']:.0f} | {e['mean_inliers']:.0f} |")
+                    f"{e['n_pairs']} | {e['failed']} | {e['mean_matches']:.0f} | "
+                    f"{e['mean_inliers']:.0f} |")
     return "\n".join(rows)
 
 
