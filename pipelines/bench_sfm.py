@@ -46,6 +46,8 @@ PEER_MATCHING = ("exhaustive", "spatial")
 BENCH_FILE = "bench.json"
 # Stage order in the tables (ours, then the peer's).
 STAGES = ("extract", "pairs", "match", "import", "map", "georef", "report")
+# Stages that ours-no-priors takes over from ours (same photos, features and pairs).
+SHARED_STAGES = ("extract", "pairs", "match")
 # An image whose track runs more than this off the main flight axis is at a turn.
 STRIP_TURN_DEG = 60.0
 
@@ -189,8 +191,12 @@ def _finished(folder: Path, settings: Mapping[str, Any]) -> dict[str, Any] | Non
 
 def run_ours(image_dir: Path, folder: Path, features: str, use_priors: bool,
              num_neighbors: int, max_keypoints: int, resize_max: int, device: str,
-             overwrite: bool) -> dict[str, Any]:
-    """Our pipeline into ``folder``; returns its bench record (resumed if finished)."""
+             overwrite: bool, share_from: Path | None = None) -> dict[str, Any]:
+    """Our pipeline into ``folder``; returns its bench record (resumed if finished).
+
+    ``share_from``: a finished run of ours on the same photos and features whose features,
+    pairs and matches are copied in first, so that only import and mapping run again.
+    """
     settings = {"pipeline": "ours", "features": features, "use_priors": use_priors,
                 "pairs": "gps", "num_neighbors": num_neighbors,
                 "max_keypoints": max_keypoints, "resize_max": resize_max}
@@ -200,8 +206,12 @@ def run_ours(image_dir: Path, folder: Path, features: str, use_priors: bool,
         return done
     log(f"{folder.name}: drkf_sfm reconstruct, features={features}, "
         f"priors={'on' if use_priors else 'off'}")
+    if overwrite and share_from is not None:
+        shutil.rmtree(folder, ignore_errors=True)
+        overwrite = False   # the shared files are fresh; main(overwrite) would redo them
     folder.mkdir(parents=True, exist_ok=True)
     (folder / BENCH_FILE).unlink(missing_ok=True)
+    shared = share_from is not None and _share(share_from, folder)
     t0 = time.perf_counter()
     error = None
     try:
@@ -216,12 +226,37 @@ def run_ours(image_dir: Path, folder: Path, features: str, use_priors: bool,
             traceback.print_exc()
     wall = time.perf_counter() - t0
     rep = read_json(folder / "report.json")
+    timings = dict(rep.get("timings_s", {}))
+    if shared:
+        timings.update({k: f"from {share_from.name}" for k in SHARED_STAGES
+                        if k in timings and not isinstance(timings[k], (int, float))})
     record = {"complete": error is None and bool(rep), "settings": settings,
-              "wall_s": round(wall, 2), "timings_s": rep.get("timings_s", {}),
-              "error": error}
+              "wall_s": round(wall, 2), "timings_s": timings, "error": error,
+              "shared_from": share_from.name if shared else None}
     report.write_json(folder / BENCH_FILE, record)
     log(f"{folder.name}: done in {wall:.0f} s")
     return record
+
+
+def _share(src: Path, dst: Path) -> bool:
+    """Copy a finished run's features, pairs and matches (and their state) into ``dst``.
+
+    reconstruct's own resume (state.json digests of names, features and pairs) then skips
+    those stages; import and map are forgotten so that they run with the new priors setting.
+    """
+    if not read_json(src / BENCH_FILE).get("complete"):
+        return False
+    files = ("features.h5", "pairs.txt", "matches.h5")
+    if not all((src / f).is_file() for f in files) or (dst / "features.h5").exists():
+        return False
+    for f in files:
+        shutil.copy2(src / f, dst / f)
+    state = read_json(src / "state.json")
+    for k in ("import", "map"):
+        state.pop(k, None)
+    report.write_json(dst / "state.json", state)
+    log(f"{dst.name}: features, pairs and matches copied from {src.name}")
+    return True
 
 
 class _PeerState:
@@ -552,7 +587,8 @@ def main(argv: list[str] | None = None) -> int:
         for pri in variants:
             name = "ours" if pri else "ours-no-priors"
             rec = run_ours(images, out / name, args.features, pri, args.num_neighbors,
-                           args.max_keypoints, args.resize_max, args.device, args.overwrite)
+                           args.max_keypoints, args.resize_max, args.device, args.overwrite,
+                           share_from=None if pri else out / "ours")
             runs.append((name, f"ours ({args.features}, GPS pairs, "
                                f"{'GPS priors' if pri else 'no priors'})", rec))
     matchers = {"both": PEER_MATCHING, "none": ()}.get(args.peer_matching,
