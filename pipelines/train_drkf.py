@@ -4,10 +4,12 @@
 
 Stages (paper, "DRKF"): (1) train ``base`` with 0-360 degree homography augmentation;
 (2) freeze MOFA(base), N = 4, as the teacher; (3) train the ``rkf`` student with
-L_ori + lambda2 * L_dis; (4) deploy() (fold the RKF branches) and save. ``--ablation`` also
-trains ``rkf`` (no distillation), ``dbase`` (base student distilled from MOFA) and the RKF
-fusion variants (sum fusion, learned fusion with equal init). Every stage resumes from its
-checkpoint, so re-running the same command continues an interrupted recipe.
+L_ori + lambda2 * L_dis, starting from the base weights (branch weights (1, 0, 0, 0)); (4)
+deploy() (fold the RKF branches) and save. ``--ablation`` also trains, from the same start and
+for the same budget, ``dbase`` (base distilled from MOFA), ``base-ft`` and ``rkf-ft`` (no
+distillation), and from scratch at a short budget ``base-short`` against the RKF fusion variants
+(learned asym / equal init, sum). Every stage resumes from its checkpoint, so re-running the same
+command continues an interrupted recipe; ``--only NAME`` runs one stage (to run several at once).
 
 ``--ship`` copies the deployed ``base`` and ``drkf`` weights into drkf_sfm/models/weights/ and
 writes the model card with the held-out validation metric of each run.
@@ -31,16 +33,43 @@ import torch
 from drkf_sfm.models import MOFA, WEIGHTS_DIR, load_model
 from drkf_sfm.train.data import default_train_dirs, load_images
 from drkf_sfm.train.loop import TrainConfig, train
-from drkf_sfm.train.validate import dense_mnn_accuracy
+from drkf_sfm.train.validate import keypoint_mma
 
 RECIPES = {
-    "cpu": dict(iterations=2500, batch_size=8, crop=160, threads=2),
-    "gpu": dict(iterations=20000, batch_size=16, crop=256, threads=8),
+    # base from scratch; students start from base (see README, "Training"); ablation runs are short
+    "cpu": dict(base_iterations=2000, student_iterations=1000, ablation_iterations=500,
+                batch_size=8, crop=160, threads=1),
+    "gpu": dict(base_iterations=20000, student_iterations=10000, ablation_iterations=5000,
+                batch_size=16, crop=256, threads=8),
 }
 
 
-def run_stage(name: str, stage: str, root: Path, base_cfg: dict, images, **over) -> Path:
-    cfg = TrainConfig(stage=stage, output=str(root / name), **{**base_cfg, **over})
+def stage_plan(recipe: dict, teacher: str) -> dict[str, tuple[str, dict]]:
+    """Run name -> (stage, options). ``teacher`` is the trained base weights."""
+    stu = {"iterations": recipe["student_iterations"], "init": teacher}
+    abl = {"iterations": recipe["ablation_iterations"]}
+    return {
+        "base": ("base", {"iterations": recipe["base_iterations"]}),
+        # the shipped model: RKF student, learned fusion, distilled from MOFA(base)
+        "drkf": ("drkf", {**stu, "teacher": teacher, "fusion": "learned"}),
+        # ablation at the student budget: same start, with and without distillation / RKF
+        "dbase": ("dbase", {**stu, "teacher": teacher}),
+        "base-ft": ("base", stu),
+        "rkf-ft": ("rkf", {**stu, "fusion": "learned"}),
+        # ablation from scratch at a short budget: the RKF fusion variants against base
+        "base-short": ("base", abl),
+        "rkf-asym": ("rkf", {**abl, "fusion": "learned", "fusion_init": "asym"}),
+        "rkf-equal": ("rkf", {**abl, "fusion": "learned", "fusion_init": "equal"}),
+        "rkf-sum": ("rkf", {**abl, "fusion": "sum"}),
+    }
+
+
+SHIPPED = ("base", "drkf")
+ABLATION = ("dbase", "base-ft", "rkf-ft", "base-short", "rkf-asym", "rkf-equal", "rkf-sum")
+
+
+def run_stage(name: str, stage: str, root: Path, common: dict, images, **over) -> Path:
+    cfg = TrainConfig(stage=stage, output=str(root / name), **{**common, **over})
     done = root / name / "model.pt"
     ckpt = root / name / "checkpoint.pt"
     if done.exists() and ckpt.exists() and torch.load(ckpt, weights_only=False)["step"] >= cfg.iterations:
@@ -58,48 +87,44 @@ def main() -> None:
     p.add_argument("--output", type=Path, default=Path("runs"))
     p.add_argument("--images", type=Path, nargs="*", default=[], help="extra training folders")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--iterations", type=int, help="override the recipe's iterations")
+    p.add_argument("--only", help="train just this run of the plan (to run stages in parallel)")
     p.add_argument("--ablation", action="store_true", help="also train rkf, dbase and fusion variants")
     p.add_argument("--ship", action="store_true", help="copy base and drkf weights into the package")
     args = p.parse_args()
 
-    base_cfg = {**RECIPES[args.recipe], "device": args.device}
-    if args.iterations:
-        base_cfg["iterations"] = args.iterations
+    recipe = RECIPES[args.recipe]
+    common = {"batch_size": recipe["batch_size"], "crop": recipe["crop"], "threads": recipe["threads"],
+              "device": args.device}
     dirs = default_train_dirs() + list(args.images)
     train_images = load_images(dirs, split="train")
     val_images = load_images(dirs, split="val")
     print(f"training on {len(train_images)} images from {[str(d) for d in dirs]}; "
           f"{len(val_images)} held out for validation")
 
-    runs = {"base": run_stage("base", "base", args.output, base_cfg, train_images)}
-    teacher = str(runs["base"])
-    runs["drkf"] = run_stage("drkf", "drkf", args.output, base_cfg, train_images, teacher=teacher,
-                             fusion="learned", fusion_init="asym")
-    if args.ablation:
-        runs["rkf"] = run_stage("rkf", "rkf", args.output, base_cfg, train_images,
-                                fusion="learned", fusion_init="asym")
-        runs["dbase"] = run_stage("dbase", "dbase", args.output, base_cfg, train_images, teacher=teacher)
-        short = {"iterations": max(200, base_cfg["iterations"] // 4)}
-        runs["rkf-sum"] = run_stage("rkf-sum", "rkf", args.output, {**base_cfg, **short}, train_images,
-                                    fusion="sum")
-        runs["rkf-equal"] = run_stage("rkf-equal", "rkf", args.output, {**base_cfg, **short}, train_images,
-                                      fusion="learned", fusion_init="equal")
-
+    teacher = str(args.output / "base" / "model.pt")
+    plan = stage_plan(recipe, teacher)
+    names = [args.only] if args.only else ["base", "drkf", *(ABLATION if args.ablation else ())]
+    runs = {}
+    for name in names:
+        stage, over = plan[name]
+        runs[name] = run_stage(name, stage, args.output, common, train_images, **over)
+    if args.only:
+        return
+    base_cfg = recipe
     torch.set_num_threads(base_cfg["threads"])
     metrics = {}
     models = {k: load_model(str(v)) for k, v in runs.items()}
     models["mofa(base)"] = MOFA(models["base"], 4)
     for k, m in models.items():
-        metrics[k] = {"upright": round(dense_mnn_accuracy(m, val_images, rotated=False), 3),
-                      "rotated": round(dense_mnn_accuracy(m, val_images, rotated=True), 3)}
-        print(f"{k:12s} held-out dense MNN accuracy: upright {metrics[k]['upright']:.3f} "
-              f"rotated {metrics[k]['rotated']:.3f}")
+        metrics[k] = {f"kp_mma3_{s}": round(keypoint_mma(m, val_images, rotated=s == "rotated"), 3)
+                      for s in ("upright", "rotated")}
+        print(f"{k:12s} held-out keypoint MMA@3px: upright {metrics[k]['kp_mma3_upright']:.3f} "
+              f"rotated {metrics[k]['kp_mma3_rotated']:.3f}")
     (args.output / "validation.json").write_text(json.dumps(metrics, indent=2))
 
     if args.ship:
         WEIGHTS_DIR.mkdir(parents=True, exist_ok=True)
-        card = {"data": [str(d) for d in dirs], "recipe": args.recipe, "recipe_settings": base_cfg,
+        card = {"data": [str(d) for d in dirs], "recipe": args.recipe, "recipe_settings": recipe,
                 "hardware": f"{platform.machine()} {platform.processor() or ''}, "
                             f"{torch.get_num_threads()} threads, device {args.device}",
                 "validation": metrics, "models": {}}

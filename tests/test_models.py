@@ -157,3 +157,12 @@ def test_extract_rejects_images_smaller_than_a_cell():
         model.extract(torch.rand(1, 1, 7, 40))
     with pytest.raises(ValueError, match="smaller than one"):
         MOFA(model).extract(torch.rand(1, 1, 40, 5))
+
+
+def test_fine_detector_option_deploys_exactly():
+    model = randomize_bn(build_model("rkf", fine_detector=True)).eval()
+    set_explicit(model, True)
+    deployed = model.deploy().eval()
+    x = torch.rand(1, 1, 40, 56)
+    with torch.no_grad():
+        torch.testing.assert_close(deployed.dense(x)["scores"], model.dense(x)["scores"], atol=1e-4, rtol=0)

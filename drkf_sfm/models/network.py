@@ -7,7 +7,10 @@ sides are multiples of 8 (a strided 3x3 grid would shift by one pixel under rota
 
 Heads at 1/8 resolution: a 128-D descriptor map (L2-normalised) and a detector with 8*8 logits
 per cell that pixel-shuffle into a full-resolution score map (the shape the paper's local
-score distillation uses). Scores are sigmoid(logits).
+score distillation uses). Scores are sigmoid(logits). Optionally (``fine_detector``) a small
+full-resolution branch on the first block's features adds to those logits, since the 1/8
+features alone must encode where inside its cell a keypoint lies (XFeat feeds raw pixels to its
+keypoint head for the same reason); it is off in the shipped recipe (see NetConfig).
 """
 
 from __future__ import annotations
@@ -36,6 +39,9 @@ class NetConfig:
     # (channels, number of 3x3 convs) per scale 1, 1/2, 1/4, 1/8
     stages: list = field(default_factory=lambda: [(8, 1), (16, 1), (32, 2), (96, 3)])
     desc_dim: int = 128
+    # Full-resolution branch of the detector (see module docstring). Off in the shipped recipe:
+    # after 250 iterations it had not improved keypoint accuracy, and no longer run fit.
+    fine_detector: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -84,6 +90,9 @@ class DRKFNet(nn.Module):
         # 1x1 heads: a rotated 1x1 kernel is itself, so these stay plain convolutions.
         self.descriptor = nn.Conv2d(cin, cfg.desc_dim, 1)
         self.detector = nn.Conv2d(cin, CELL * CELL, 1)
+        if cfg.fine_detector:
+            c1 = cfg.stages[0][0]
+            self.fine = nn.Sequential(ConvBlock(cfg, c1, 8, 3), nn.Conv2d(8, 1, 1))
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.dense(image)
@@ -101,9 +110,13 @@ class DRKFNet(nn.Module):
             raise ValueError(f"image of {w}x{h} px is smaller than one {CELL}x{CELL} network cell")
         ph, pw = (-h) % CELL, (-w) % CELL
         x = F.pad(image, (0, pw, 0, ph), mode="replicate") if ph or pw else image
-        feat = self.encoder(x)
+        full = self.encoder[0](x)  # the first block runs at full resolution
+        feat = self.encoder[1:](full)
         desc = F.normalize(self.descriptor(feat), dim=1)
-        logits = F.pixel_shuffle(self.detector(feat), CELL)[..., :h, :w]
+        logits = F.pixel_shuffle(self.detector(feat), CELL)
+        if self.cfg.fine_detector:
+            logits = logits + self.fine(full)
+        logits = logits[..., :h, :w]
         return {"descriptors": desc, "scores": torch.sigmoid(logits), "logits": logits}
 
     @torch.no_grad()
