@@ -48,6 +48,8 @@ BENCH_FILE = "bench.json"
 STAGES = ("extract", "pairs", "match", "import", "map", "georef", "report")
 # Stages that ours-no-priors takes over from ours (same photos, features and pairs).
 SHARED_STAGES = ("extract", "pairs", "match")
+# COLMAP's two-view verification minimum (TwoViewGeometryOptions.min_num_inliers).
+MIN_PAIR_INLIERS = 15
 # An image whose track runs more than this off the main flight axis is at a turn.
 STRIP_TURN_DEG = 60.0
 
@@ -382,8 +384,9 @@ def run_peer(image_dir: Path, folder: Path, extract_dir: Path, names: Sequence[s
                     "matched_pairs": d.num_matched_image_pairs(),
                     "verified_pairs": d.num_verified_image_pairs(),
                     "inlier_matches": d.num_inlier_matches()}
-            log(f"  [match] {state.data['database']['verified_pairs']} of "
-                f"{state.data['database']['matched_pairs']} pairs verified")
+            pc = pair_counts(db)
+            log(f"  [match] {pc['verified']} of {pc['matched']} pairs verified "
+                f"(>= {MIN_PAIR_INLIERS} inliers)")
             state.data["done"] = ["match"]   # a new database invalidates the model
             state.mark("match")
         if state.done("map") and mapping.is_complete(model_dir):
@@ -447,8 +450,9 @@ def summarise(name: str, folder: Path, record: Mapping[str, Any], label: str,
         "gps_v_median_m": res.get("vertical_m", {}).get("median"),
         "timings_s": record.get("timings_s") or rep.get("timings_s", {}),
         "wall_s": record.get("wall_s"),
-        "unregistered_images": rep.get("unregistered_images", []),
+        "unregistered_images": rep.get("unregistered_images", []),  # completed below
         "origin": geo.get("origin"),
+        "pairs": pair_counts(folder / "database.db"),
     }
     if row["registered"] and row["images"]:
         names_in_model = set()
@@ -464,6 +468,20 @@ def summarise(name: str, folder: Path, record: Mapping[str, Any], label: str,
             set(row["unregistered_images"])
             | {n for n in gps if names_in_model and n not in names_in_model})
     return row
+
+
+def pair_counts(database_path: Path, min_inliers: int = MIN_PAIR_INLIERS) -> dict[str, int]:
+    """Image pairs matched, and verified with at least ``min_inliers`` inlier matches.
+
+    ``Database.num_verified_image_pairs`` also counts pairs whose verification failed
+    (COLMAP stores a two-view geometry row for every tried pair), so count the inliers.
+    """
+    if not database_path.is_file():
+        return {}
+    with pycolmap.Database.open(str(database_path)) as db:
+        _, counts = db.read_two_view_geometry_num_inliers()
+        return {"matched": db.num_matched_image_pairs(),
+                "verified": int(sum(n >= min_inliers for n in counts))}
 
 
 def _f(v: Any, fmt: str = ".2f") -> str:
@@ -483,13 +501,16 @@ def markdown(summary: Mapping[str, Any]) -> str:
     """summary.md: the main table, the GPS residual pattern and the model agreement."""
     rows = summary["pipelines"]
     lines = [f"# SfM benchmark: {summary['images_dir']} ({summary['num_images']} images)", "",
-             "| pipeline | registered | 3D points | track length | reproj. error (px) "
-             "| GPS h median / max (m) | GPS v median (m) | time per stage (s) | total (s) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| pipeline | registered | pairs verified / matched | 3D points | track length "
+             "| reproj. error (px) | GPS h median / max (m) | GPS v median (m) "
+             "| time per stage (s) | total (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         note = "" if r["complete"] else " **FAILED**"
+        pc = r.get("pairs") or {}
+        pairs = f"{pc['verified']} / {pc['matched']}" if pc else "-"
         lines.append(
-            f"| {r['label']}{note} | {r['registered']}/{r['images']} | {r['points3D']} "
+            f"| {r['label']}{note} | {r['registered']}/{r['images']} | {pairs} | {r['points3D']} "
             f"| {_f(r['mean_track_length'])} | {_f(r['mean_reprojection_error_px'], '.3f')} "
             f"| {_f(r['gps_h_median_m'], '.1f')} / {_f(r['gps_h_max_m'], '.1f')} "
             f"| {_f(r['gps_v_median_m'], '.1f')} | {_stages(r['timings_s'])} "

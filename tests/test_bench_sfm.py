@@ -63,7 +63,8 @@ def _row(**kw):
            "mean_reprojection_error_px": 0.6123, "georegistered": True, "georef_inliers": 9,
            "georef_vertical": "levelled", "gps_h_median_m": 7.46, "gps_h_max_m": 13.1,
            "gps_v_median_m": 9.04, "timings_s": {"extract": 7.2, "map": "skipped (done)"},
-           "wall_s": 18.4, "unregistered_images": ["IMG_9.jpg"], "origin": {"lat": 1}}
+           "wall_s": 18.4, "unregistered_images": ["IMG_9.jpg"], "origin": {"lat": 1},
+           "pairs": {"matched": 45, "verified": 40}}
     row.update(kw)
     return row
 
@@ -76,15 +77,15 @@ def test_markdown_table_rows_and_failures():
                                           mean_reprojection_error_px=None,
                                           gps_h_median_m=None, gps_h_max_m=None,
                                           gps_v_median_m=None, georegistered=False,
-                                          unregistered_images=[], origin=None)],
+                                          unregistered_images=[], origin=None, pairs={})],
                "agreement": {}}
     md = bench.markdown(summary)
     lines = md.splitlines()
     row = next(s for s in lines if s.startswith("| ours (x) |"))
-    assert "| 9/10 | 1234 | 3.46 | 0.612 | 7.5 / 13.1 | 9.0 |" in row
+    assert "| 9/10 | 40 / 45 | 1234 | 3.46 | 0.612 | 7.5 / 13.1 | 9.0 |" in row
     assert "extract 7, map (skipped (done))" in row and row.endswith("| 18 |")
     peer = next(s for s in lines if s.startswith("| peer **FAILED** |"))
-    assert "| 0/10 | 0 | - | - | - / - | - |" in peer
+    assert "| 0/10 | - | 0 | - | - | - / - | - |" in peer
     assert "- peer: RuntimeError: no model" in md
     assert "- ours (x): 1 unregistered: IMG_9.jpg" in md
 
@@ -107,7 +108,7 @@ def test_peer_on_four_images_is_registered_in_our_frame_and_resumes(tmp_path):
     o = georef.enu_origin(gps)
     assert [row["origin"][k] for k in ("lat", "lon", "alt")] == pytest.approx(list(o))
     assert (out / "colmap-exhaustive" / "overview.png").is_file()
-    assert "| pycolmap SIFT, exhaustive matching (no priors) | 4/4 |" in (
+    assert "| pycolmap SIFT, exhaustive matching (no priors) | 4/4 | 6 / 6 |" in (
         out / "summary.md").read_text()
     # a re-run reuses the finished peer (no new extraction or mapping)
     t0 = time.perf_counter()
