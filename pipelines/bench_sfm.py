@@ -100,8 +100,9 @@ def strip_directions(gps_enu: Mapping[str, np.ndarray], axis: np.ndarray
     """Image name -> (strip index, direction) along ``axis``, from the GPS track in name order.
 
     Direction is +1/-1 for an image flown forward/backward along the main axis (central
-    difference of its neighbours' positions), 0 at a turn (the track there runs more than
-    ``STRIP_TURN_DEG`` off the axis); a strip is a run of images with one direction.
+    difference of its neighbours' positions), 0 where the track runs more than
+    ``STRIP_TURN_DEG`` off the axis (a turn, or a line flown across the others); a strip is
+    a run of images with one direction.
     """
     names = sorted(gps_enu)
     xy = np.array([gps_enu[n][:2] for n in names])
@@ -141,7 +142,7 @@ def residual_pattern(res: Mapping[str, np.ndarray], gps_enu: Mapping[str, np.nda
     direction = np.array([strips[n][1] for n in names])
     out: dict[str, Any] = {
         "num_strips": len({strips[n][0] for n in names if strips[n][1]}),
-        "turn_images": int((direction == 0).sum()),
+        "off_axis_images": int((direction == 0).sum()),
         "main_axis_enu": [float(axis[0]), float(axis[1])]}
     for key, mask in (("forward", direction > 0), ("backward", direction < 0)):
         if mask.any():
@@ -517,7 +518,7 @@ def markdown(summary: Mapping[str, Any]) -> str:
             f"| {_f(r['wall_s'], '.0f')} |")
     lines += ["", "GPS residual (camera centre - EXIF GPS, m) along / across the main flight "
               "axis, median per strip direction; vertical slope against capture order:", "",
-              "| pipeline | strips (turn images) | forward: along / across "
+              "| pipeline | strips (off-axis images) | forward: along / across "
               "| backward: along / across | vertical slope (m/image) | georef |",
               "|---|---|---|---|---|---|"]
     for r in rows:
@@ -528,7 +529,8 @@ def markdown(summary: Mapping[str, Any]) -> str:
             continue
         fb = [f"{_f(p[k]['along_median_m'], '+.1f')} / {_f(p[k]['across_median_m'], '+.1f')}"
               if k in p else "-" for k in ("forward", "backward")]
-        lines.append(f"| {r['label']} | {p['num_strips']} ({p['turn_images']}) | {fb[0]} | {fb[1]} "
+        lines.append(f"| {r['label']} | {p['num_strips']} ({p['off_axis_images']}) "
+                     f"| {fb[0]} | {fb[1]} "
                      f"| {_f(p['vertical_slope_m_per_image'], '+.3f')} "
                      f"| {r['georef_inliers']} inliers, {r['georef_vertical'] or '-'} |")
     if summary.get("agreement"):

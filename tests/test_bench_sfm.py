@@ -54,7 +54,7 @@ def test_residual_pattern_separates_strip_directions():
     assert fwd == pytest.approx(-bwd) and abs(fwd) == pytest.approx(3.0)
     assert p["forward"]["across_median_m"] == pytest.approx(0.0, abs=1e-9)
     assert p["vertical_slope_m_per_image"] == pytest.approx(-0.5)
-    assert p["forward"]["images"] + p["backward"]["images"] + p["turn_images"] == len(gps)
+    assert p["forward"]["images"] + p["backward"]["images"] + p["off_axis_images"] == len(gps)
 
 
 def _row(**kw):
