@@ -6,9 +6,10 @@ Stages (paper, "DRKF"): (1) train ``base`` with 0-360 degree homography augmenta
 (2) freeze MOFA(base), N = 4, as the teacher; (3) train the ``rkf`` student with
 L_ori + lambda2 * L_dis, starting from the base weights (branch weights (1, 0, 0, 0)); (4)
 deploy() (fold the RKF branches) and save. ``--ablation`` also trains, from the same start and
-for the same budget, ``dbase`` (base distilled from MOFA), ``base-ft`` and ``rkf-ft`` (no
-distillation), and from scratch at a short budget ``base-short`` against the RKF fusion variants
-(learned asym / equal init, sum). Every stage resumes from its checkpoint, so re-running the same
+for the same budget, ``dbase`` (base distilled from MOFA) and ``base-ft`` (no distillation: the
+control for the extra iterations), and from scratch at a short budget ``base-short`` against the
+RKF fusion variants ``rkf-asym`` (learned, init (1, .1, .1, .1)) and ``rkf-sum`` (the paper's
+sum); ``rkf-equal`` (learned, equal init) is in the plan but not in the default ablation. Every stage resumes from its checkpoint, so re-running the same
 command continues an interrupted recipe; ``--only NAME`` runs one stage (to run several at once).
 
 ``--ship`` copies the deployed ``base`` and ``drkf`` weights into drkf_sfm/models/weights/ and
@@ -37,7 +38,7 @@ from drkf_sfm.train.validate import keypoint_mma
 
 RECIPES = {
     # base from scratch; students start from base (see README, "Training"); ablation runs are short
-    "cpu": dict(base_iterations=2000, student_iterations=1000, ablation_iterations=500,
+    "cpu": dict(base_iterations=2000, student_iterations=600, ablation_iterations=300,
                 batch_size=8, crop=160, threads=1),
     "gpu": dict(base_iterations=20000, student_iterations=10000, ablation_iterations=5000,
                 batch_size=16, crop=256, threads=8),
@@ -55,7 +56,6 @@ def stage_plan(recipe: dict, teacher: str) -> dict[str, tuple[str, dict]]:
         # ablation at the student budget: same start, with and without distillation / RKF
         "dbase": ("dbase", {**stu, "teacher": teacher}),
         "base-ft": ("base", stu),
-        "rkf-ft": ("rkf", {**stu, "fusion": "learned"}),
         # ablation from scratch at a short budget: the RKF fusion variants against base
         "base-short": ("base", abl),
         "rkf-asym": ("rkf", {**abl, "fusion": "learned", "fusion_init": "asym"}),
@@ -65,7 +65,7 @@ def stage_plan(recipe: dict, teacher: str) -> dict[str, tuple[str, dict]]:
 
 
 SHIPPED = ("base", "drkf")
-ABLATION = ("dbase", "base-ft", "rkf-ft", "base-short", "rkf-asym", "rkf-equal", "rkf-sum")
+ABLATION = ("dbase", "base-ft", "base-short", "rkf-asym", "rkf-sum")
 
 
 def run_stage(name: str, stage: str, root: Path, common: dict, images, **over) -> Path:
