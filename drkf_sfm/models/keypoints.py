@@ -43,13 +43,16 @@ def extract_keypoints(
     scores: torch.Tensor,
     descriptors: torch.Tensor,
     max_keypoints: int = 4096,
-    nms_radius: int = 4,
+    nms_radius: int = 2,
     border: int = 4,
     threshold: float = 0.0,
     cell: int = 8,
     subpixel: bool = True,
 ) -> list[dict[str, torch.Tensor]]:
     """Keypoints from dense maps, one dict per batch element.
+
+    ``nms_radius`` 2 (a 5x5 window, as ALIKED and DISK use) was chosen on held-out training
+    pairs: keypoint MMA@3 px 0.35 against 0.19 with SuperPoint's radius 4 (README, "Training").
 
     Args:
         scores: (B, 1, H, W) detection scores in [0, 1].
