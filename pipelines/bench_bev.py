@@ -27,7 +27,7 @@ from drkf_sfm.bench.bev import BuildOptions, build, counts_table, evaluate, mark
 from drkf_sfm.errors import UserError  # noqa: E402
 from drkf_sfm.features.extractors import available_extractors  # noqa: E402
 
-DEFAULT_IMAGES = "/work/shared/datasets/caliterra/images"
+DEFAULT_IMAGES = str(Path(__file__).resolve().parents[1].parent / "shared/datasets/caliterra/images")
 TABLE_METHODS = ("drkf", "rkf", "base", "mofa", "sift", "colmap-sift", "orb", "akaze",
                  "aliked-n16", "aliked-n16rot", "disk", "xfeat")
 SPLITS = {"real": ("bev", False), "roll": ("bev-roll", True)}

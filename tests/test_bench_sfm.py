@@ -13,7 +13,7 @@ import pytest
 from drkf_sfm.sfm import exif, georef
 
 ROOT = Path(__file__).resolve().parents[1]
-CALITERRA = Path("/work/shared/datasets/caliterra/images")
+from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
 # two neighbouring strips flown in opposite directions, 2 images each (not collinear)
 SUBSET = ["IMG_9390.jpg", "IMG_9391.jpg", "IMG_9396.jpg", "IMG_9397.jpg"]
 

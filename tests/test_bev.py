@@ -486,7 +486,7 @@ def test_cli_registers_commands(tmp_path):
     assert main(["bev-build", str(tmp_path / "none"), "--output", str(tmp_path / "o")]) == 2
 
 
-CALITERRA = Path("/work/shared/datasets/caliterra/images")
+from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
 
 
 @pytest.mark.slow

@@ -17,7 +17,7 @@ from drkf_sfm.features import extract, extractors, h5io
 from drkf_sfm.features.images import ImageReadError, list_images, read_image
 
 torch.set_num_threads(1)
-CALITERRA = Path("/work/shared/datasets/caliterra/images")
+from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
 needs_data = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra images not available")
 
 

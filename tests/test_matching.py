@@ -19,7 +19,7 @@ from drkf_sfm.features.images import read_image
 from drkf_sfm.matching import match, pairs
 
 torch.set_num_threads(1)
-CALITERRA = Path("/work/shared/datasets/caliterra/images")
+from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
 needs_data = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra images not available")
 FIRST10 = [f"IMG_{i}.jpg" for i in range(9354, 9364)]
 

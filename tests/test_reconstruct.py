@@ -18,11 +18,11 @@ from drkf_sfm import cli
 from drkf_sfm.errors import UserError
 from drkf_sfm.sfm import database, mapping, reconstruct
 
-CALITERRA = Path("/work/shared/datasets/caliterra/images")
+from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
 pytestmark = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra dataset not present")
 
-# The feature conf of the end-to-end test: switch to "drkf" once its trained weights ship.
-FEATURES = "sift"
+# The end-to-end test runs the product's default: the shipped DRKF weights.
+FEATURES = "drkf"
 MAX_KEYPOINTS = 2048
 # Two neighbouring strips flown in opposite directions (images rotated ~180 deg between them),
 # 4 images each: GPS spread 44 x 30 m, far from a straight line.

@@ -27,7 +27,7 @@ from drkf_sfm.features import h5io
 from drkf_sfm.matching import pairs as pairs_mod
 from drkf_sfm.sfm import database, exif, mapping
 
-CALITERRA = Path("/work/shared/datasets/caliterra/images")
+from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
 pytestmark = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra images not available")
 
 # A short strip of consecutive overlapping frames (GPS, EXIF focal).

@@ -15,7 +15,7 @@ import pytest
 
 from drkf_sfm.sfm import database, exif, georef
 
-CALITERRA = Path("/work/shared/datasets/caliterra/images")
+from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
 needs_data = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra dataset not present")
 
 # Canon SX260 HS: 4.5 mm lens; the copies here are 1600x1200 with rescaled FocalPlane tags.
