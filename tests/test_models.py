@@ -166,3 +166,38 @@ def test_fine_detector_option_deploys_exactly():
     x = torch.rand(1, 1, 40, 56)
     with torch.no_grad():
         torch.testing.assert_close(deployed.dense(x)["scores"], model.dense(x)["scores"], atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["drkf", "base"])
+def test_shipped_weights_load_and_extract_on_a_real_image(name):
+    import cv2
+
+    from conftest import CALITERRA
+    from drkf_sfm.models import available_weights, load_model
+
+    assert name in available_weights()
+    model = load_model(name)
+    assert model.cfg.variant == "base"  # deployed: plain convolutions only
+    assert not any(isinstance(m, RKFConv2d) for m in model.modules())
+    img = cv2.imread(str(CALITERRA / "IMG_9390.jpg"), cv2.IMREAD_GRAYSCALE)
+    img = cv2.resize(img, (640, 480), interpolation=cv2.INTER_AREA)
+    x = torch.from_numpy(img).float()[None, None] / 255
+    out = model.extract(x, max_keypoints=1024)
+    assert out["keypoints"].shape == (1024, 2) and out["descriptors"].shape == (1024, 128)
+    assert out["keypoints"][:, 0].std() > 100 and out["keypoints"][:, 1].std() > 80
+
+    # Trained, not random: against the same scene shifted by (21, 13) px (not a multiple of the
+    # 8-px cell), many mutual matches are correct; a random-weight network gets almost none.
+    # (Measured 0.42; with a cell-aligned shift it is 0.94: see README, "Known limits".)
+    def precision(m):
+        a = m.extract(x[..., :448, :608], max_keypoints=1024)
+        b = m.extract(x[..., 13:461, 21:629], max_keypoints=1024)
+        sim = a["descriptors"] @ b["descriptors"].t()
+        nn = sim.argmax(1)
+        mutual = sim.argmax(0)[nn] == torch.arange(len(nn))
+        err = (a["keypoints"][mutual] - torch.tensor([21.0, 13.0]) - b["keypoints"][nn[mutual]]).norm(dim=1)
+        return (err < 3).float().mean().item()
+
+    torch.manual_seed(0)
+    assert precision(model) > 0.3
+    assert precision(build_model("base").eval()) < 0.1
