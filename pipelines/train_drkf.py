@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shutil
 import time
@@ -124,13 +125,20 @@ def main() -> None:
 
     if args.ship:
         WEIGHTS_DIR.mkdir(parents=True, exist_ok=True)
-        card = {"data": [str(d) for d in dirs], "recipe": args.recipe, "recipe_settings": recipe,
+        card = {"data": [os.path.relpath(d, Path(__file__).resolve().parents[1]) for d in dirs],
+                "recipe": args.recipe, "recipe_settings": recipe,
+                "command": "python pipelines/train_drkf.py --recipe cpu --ablation --ship",
                 "hardware": f"{platform.machine()} {platform.processor() or ''}, "
                             f"{torch.get_num_threads()} threads, device {args.device}",
                 "validation": metrics, "models": {}}
         for name in ("base", "drkf"):
             shutil.copyfile(runs[name], WEIGHTS_DIR / f"{name}.pt")
             meta = torch.load(runs[name], weights_only=True)["meta"]
+            meta["config"] = {k: v for k, v in meta["config"].items() if k not in ("images", "output")}
+            meta["config"]["teacher"] = meta["config"]["teacher"] and "base (MOFA, N=4)"
+            meta["config"]["init"] = meta["config"]["init"] and "base"
+            log = Path(runs[name]).parent / "log.csv"
+            meta["train_seconds_total"] = float(log.read_text().strip().splitlines()[-1].split(",")[1])
             card["models"][name] = meta
         (WEIGHTS_DIR / "MODEL_CARD.json").write_text(json.dumps(card, indent=2, default=str))
         print(f"shipped {sorted(card['models'])} to {WEIGHTS_DIR}")
