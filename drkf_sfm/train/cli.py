@@ -19,6 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--images", type=Path, nargs="*", default=[],
                    help="training image folders (default: ../shared/datasets/{seneca,lewis}/images)")
     p.add_argument("--teacher", default="", help="trained base weights; MOFA of it is the teacher")
+    p.add_argument("--init", default="", help="start from these trained weights (students: the base)")
+    p.add_argument("--fine-detector", action="store_true", help="add the full-resolution detector branch")
     p.add_argument("--device", default="cpu", help="cpu, cuda or auto")
     for name in ("iterations", "batch_size", "crop", "threads", "seed", "checkpoint_every"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name))
@@ -40,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"training image folder {d} does not exist")
     if STAGES[args.stage][1] and not args.teacher:
         raise UserError(f"stage {args.stage} is distilled: pass --teacher BASE_WEIGHTS.pt")
+    if args.init and not Path(args.init).exists():
+        raise UserError(f"init weights {args.init} not found")
     if args.teacher and not Path(args.teacher).exists():
         raise UserError(f"teacher weights {args.teacher} not found")
     try:

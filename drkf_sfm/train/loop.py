@@ -44,6 +44,7 @@ class TrainConfig:
     fusion: str = "learned"
     fusion_init: str = "asym"
     n_rot: int = 4
+    fine_detector: bool = False
     desc_loss: str = "infonce"
     lambda1: float = 1.0
     lambda2: float = 1.0
@@ -74,6 +75,7 @@ class Trainer:
         self.device = _device(cfg.device)
         variant, self.distilled = STAGES[cfg.stage]
         extra = {"fusion": cfg.fusion, "fusion_init": cfg.fusion_init} if variant == "rkf" else {}
+        extra["fine_detector"] = cfg.fine_detector
         self.model = build_model(variant, n_rot=cfg.n_rot, **extra).to(self.device).train()
         if cfg.init:
             self._init_from(cfg.init)
@@ -96,9 +98,13 @@ class Trainer:
         """Start from trained (deployed) weights. RKF layers get branch weights (1, 0, ..., 0), so
         the student starts as exactly that network and learns the rotated branches from there."""
         missing, unexpected = self.model.load_state_dict(load_model(weights).state_dict(), strict=False)
-        if unexpected or any(not k.endswith("branch_weight") for k in missing):
+        new_fine = [k for k in missing if k.startswith("fine.")]
+        if unexpected or any(not k.endswith("branch_weight") for k in set(missing) - set(new_fine)):
             raise ValueError(f"{weights} does not fit stage {self.cfg.stage}: {missing or unexpected}")
         with torch.no_grad():
+            if new_fine:  # a detector branch added to trained weights starts silent
+                self.model.fine[-1].weight.zero_()
+                self.model.fine[-1].bias.zero_()
             for m in self.model.modules():
                 if isinstance(m, RKFConv2d) and m.branch_weight is not None:
                     m.branch_weight.zero_()
