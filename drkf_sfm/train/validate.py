@@ -1,9 +1,7 @@
-"""A quick validation metric for training: dense mutual-NN accuracy on held-out photos.
+"""A quick validation metric for training on held-out photos: keypoint MMA of mutual-NN matches.
 
-For pairs made like the training pairs (upright: rotation within +-10 degrees; rotated: 0-360),
-the fraction of valid view-0 grid cells whose mutual nearest neighbour on view 1's grid lies
-within 8 px of the ground-truth position. Cheap (no keypoints, no matcher), so it can run
-between stages; the homography benchmark is the real evaluation.
+Pairs are made like the training pairs (upright: rotation within +-10 degrees; rotated: 0-360).
+Cheap enough to run after every stage; the homography benchmark is the real evaluation.
 """
 
 from __future__ import annotations
@@ -12,32 +10,7 @@ import numpy as np
 import torch
 
 from .data import HomographyPairs
-from .losses import _grid_points, correspondences
-
-
-@torch.no_grad()
-def dense_mnn_accuracy(model, images: list[np.ndarray], n_pairs: int = 32, crop: int = 256,
-                       rotated: bool = True, seed: int = 1234, threshold: float = 8.0) -> float:
-    data = HomographyPairs(images, crop=crop, seed=seed, max_rotation=360.0 if rotated else 10.0)
-    scores = []
-    for i in range(n_pairs):
-        img0, img1, H, m0, m1 = (t[None] for t in data[i][:5])
-        d0 = model.dense(img0)["descriptors"]
-        d1 = model.dense(img1)["descriptors"]
-        _, p1, valid = correspondences(H, m0, m1, d0.shape[-2:], img0.shape[-2:])
-        v = valid[0]
-        if v.sum() < 10:
-            continue
-        f0 = d0.flatten(2)[0].t()[v]
-        f1 = d1.flatten(2)[0].t()
-        sim = f0 @ f1.t()
-        nn01 = sim.argmax(1)
-        nn10 = sim.argmax(0)
-        mutual = nn10[nn01] == torch.arange(len(f0))
-        g1 = _grid_points(*d1.shape[-2:], d1.device)
-        err = (g1[nn01] - p1[0][v]).norm(dim=1)
-        scores.append(float((mutual & (err < threshold)).float().mean()))
-    return float(np.mean(scores)) if scores else 0.0
+from .losses import warp_points
 
 
 @torch.no_grad()
@@ -45,7 +18,6 @@ def keypoint_mma(model, images: list[np.ndarray], n_pairs: int = 32, crop: int =
                  rotated: bool = True, seed: int = 1234, threshold: float = 3.0,
                  max_keypoints: int = 512) -> float:
     """MMA at ``threshold`` px of mutual-NN matches between extracted keypoints (the real use)."""
-    from .losses import warp_points
 
     data = HomographyPairs(images, crop=crop, seed=seed, max_rotation=360.0 if rotated else 10.0)
     scores = []
