@@ -240,6 +240,9 @@ def verify(database_path: str | Path, num_threads: int = 2, random_seed: int = 0
         pairing_options=pycolmap.ExistingMatchedPairingOptions(),
         two_view_geometry_options=tvg)
     with pycolmap.Database.open(str(database_path)) as db:
+        # num_verified_image_pairs() also counts pairs whose verification failed: count the
+        # pairs that kept at least COLMAP's minimum of inliers instead.
+        _, geometries = db.read_two_view_geometries()
+        ok = sum(1 for g in geometries if len(g.inlier_matches) >= tvg.min_num_inliers)
         logger.info("Verification: %d of %d pairs verified, %d inlier matches",
-                    db.num_verified_image_pairs(), db.num_matched_image_pairs(),
-                    db.num_inlier_matches())
+                    ok, db.num_matched_image_pairs(), db.num_inlier_matches())
