@@ -24,12 +24,10 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from drkf_sfm.bench.bev import BuildOptions, build, counts_table, evaluate, markdown_table  # noqa: E402
+from drkf_sfm.bench.evaluate import available_methods  # noqa: E402
 from drkf_sfm.errors import UserError  # noqa: E402
-from drkf_sfm.features.extractors import available_extractors  # noqa: E402
 
 DEFAULT_IMAGES = str(Path(__file__).resolve().parents[1].parent / "shared/datasets/caliterra/images")
-TABLE_METHODS = ("drkf", "rkf", "base", "mofa", "sift", "colmap-sift", "orb", "akaze",
-                 "aliked-n16", "aliked-n16rot", "disk", "xfeat")
 SPLITS = {"real": ("bev", False), "roll": ("bev-roll", True)}
 
 
@@ -57,12 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     if any(s not in SPLITS for s in splits):
         print(f"bench_bev: error: --splits takes {', '.join(SPLITS)}", file=sys.stderr)
         return 2
-    available = available_extractors()
-    wanted = args.features.split(",") if args.features else list(TABLE_METHODS)
-    methods = [m for m in wanted if available.get(m, m.endswith(".pt"))]
-    missing = [m for m in wanted if m not in methods]
-    if missing:
-        print(f"not available here (skipped): {', '.join(missing)}")
+    methods = available_methods(args.features)
     lines = []
     try:
         for split in splits:

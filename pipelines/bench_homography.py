@@ -23,12 +23,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
-from drkf_sfm.bench.evaluate import evaluate, markdown_table  # noqa: E402
+from drkf_sfm.bench.evaluate import available_methods, evaluate, markdown_table  # noqa: E402
 from drkf_sfm.errors import UserError  # noqa: E402
-from drkf_sfm.features.extractors import available_extractors  # noqa: E402
 
-TABLE_METHODS = ("drkf", "rkf", "base", "mofa", "sift", "colmap-sift", "orb", "akaze",
-                 "aliked-n16", "aliked-n16rot", "disk", "xfeat")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,12 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     torch.set_num_threads(args.threads)
-    available = available_extractors()
-    wanted = args.features.split(",") if args.features else list(TABLE_METHODS)
-    methods = [m for m in wanted if available.get(m, m.endswith(".pt"))]
-    missing = [m for m in wanted if m not in methods]
-    if missing:
-        print(f"not available here (skipped): {', '.join(missing)}")
+    methods = available_methods(args.features)
     try:
         results = evaluate(args.dataset, "both", methods, args.output, max_keypoints=args.max_keypoints,
                            max_images=args.max_images, seed=args.seed, work_size=args.work_size,

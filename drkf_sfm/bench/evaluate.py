@@ -57,6 +57,25 @@ def default_matcher() -> Matcher:
     return mutual_nn
 
 
+# Every method the README tables report, in table order.
+TABLE_METHODS = ("drkf", "rkf", "base", "mofa", "sift", "colmap-sift", "orb", "akaze",
+                 "aliked-n16", "aliked-n16rot", "disk", "xfeat")
+
+
+def available_methods(features: str | None) -> list[str]:
+    """The comma-separated ``features`` (default: TABLE_METHODS) that can run here; the others
+    are named in one notice line. Weights paths (``.pt``) always count as available."""
+    from ..features.extractors import available_extractors
+
+    available = available_extractors()
+    wanted = features.split(",") if features else list(TABLE_METHODS)
+    methods = [m for m in wanted if available.get(m, m.endswith(".pt"))]
+    missing = [m for m in wanted if m not in methods]
+    if missing:
+        print(f"not available here (skipped): {', '.join(missing)}")
+    return methods
+
+
 def resolve_methods(methods: Iterable[MethodSpec] | Mapping[str, Extractor], max_keypoints: int,
                     device: str) -> tuple[list[tuple[str, Extractor]], dict[str, str]]:
     """Named extractors (via ``get_extractor``) or ready (name, callable) pairs; optional peers
