@@ -14,20 +14,10 @@ from drkf_sfm.bench.evaluate import evaluate, markdown_table, match_pair
 from drkf_sfm.bench.metrics import MMAAccumulator, PairResult, match_errors, pair_accuracy, project
 
 
-def _mnn_reference(d0: torch.Tensor, d1: torch.Tensor):
-    """Plain mutual NN on dot products, for when the project's matcher is not installed yet."""
-    sim = d0 @ d1.t()
-    nn01, nn10 = sim.argmax(1), sim.argmax(0)
-    mutual = nn10[nn01] == torch.arange(len(d0))
-    return torch.where(mutual, nn01, torch.full_like(nn01, -1)), sim.max(1).values
-
-
 def _matcher():
-    try:
-        from drkf_sfm.matching.match import mutual_nn
-        return mutual_nn
-    except ImportError:
-        return _mnn_reference
+    """The project's matcher (the same one every benchmark uses)."""
+    from drkf_sfm.matching.match import mutual_nn
+    return mutual_nn
 
 
 def _blobs(w: int = 400, h: int = 300, n: int = 60, seed: int = 0, radius: int = 4) -> np.ndarray:

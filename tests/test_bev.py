@@ -33,20 +33,10 @@ def nadir_camera(yaw_deg: float, center: np.ndarray, tilt: np.ndarray | None = N
     return R, -R @ np.asarray(center, np.float64)
 
 
-def _mnn(d0: torch.Tensor, d1: torch.Tensor):
-    """Plain mutual NN, for when the project's matcher is not importable."""
-    sim = d0 @ d1.t()
-    nn01, nn10 = sim.argmax(1), sim.argmax(0)
-    mutual = nn10[nn01] == torch.arange(len(d0))
-    return torch.where(mutual, nn01, torch.full_like(nn01, -1)), sim.max(1).values
-
-
 def _matcher():
-    try:
-        from drkf_sfm.matching.match import mutual_nn
-        return mutual_nn
-    except ImportError:
-        return _mnn
+    """The project's matcher (the same one every benchmark uses)."""
+    from drkf_sfm.matching.match import mutual_nn
+    return mutual_nn
 
 
 # --- in-plane angle ------------------------------------------------------------------------

@@ -27,7 +27,7 @@ from drkf_sfm.features import h5io
 from drkf_sfm.matching import pairs as pairs_mod
 from drkf_sfm.sfm import database, exif, mapping
 
-from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
+from conftest import CALITERRA, exif_segment as _exif_segment  # noqa: E402  (../shared beside the repository)
 pytestmark = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra images not available")
 
 # A short strip of consecutive overlapping frames (GPS, EXIF focal).
@@ -37,15 +37,6 @@ SIFT = ["--features", "sift", "--resize-max", "200", "--max-keypoints", "96"]
 
 # ---------------------------------------------------------------- helpers
 
-def _exif_segment(jpeg: bytes) -> bytes:
-    """The APP1 Exif segment (marker included) of a JPEG."""
-    i = 2
-    while i + 4 <= len(jpeg):
-        (length,) = struct.unpack(">H", jpeg[i + 2:i + 4])
-        if jpeg[i:i + 2] == b"\xff\xe1" and jpeg[i + 4:i + 10] == b"Exif\0\0":
-            return jpeg[i:i + 2 + length]
-        i += 2 + length
-    raise AssertionError("no Exif segment")
 
 
 def _ifd(entries: list[tuple[int, int, int, bytes]], start: int) -> bytes:

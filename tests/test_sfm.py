@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-import struct
 from pathlib import Path
 
 import cv2
@@ -15,22 +14,13 @@ import pytest
 
 from drkf_sfm.sfm import database, exif, georef
 
-from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
+from conftest import CALITERRA, exif_segment as _exif_segment  # noqa: E402  (../shared beside the repository)
 needs_data = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra dataset not present")
 
 # Canon SX260 HS: 4.5 mm lens; the copies here are 1600x1200 with rescaled FocalPlane tags.
 CALITERRA_FOCAL_PX = 4.5 * 6557.377049180328 / 25.4
 
 
-def _exif_segment(jpeg: bytes) -> bytes:
-    """The raw APP1 Exif segment (marker included) of a JPEG file."""
-    i = 2
-    while i + 4 <= len(jpeg):
-        (length,) = struct.unpack(">H", jpeg[i + 2:i + 4])
-        if jpeg[i:i + 2] == b"\xff\xe1" and jpeg[i + 4:i + 10] == b"Exif\0\0":
-            return jpeg[i:i + 2 + length]
-        i += 2 + length
-    raise AssertionError("no Exif segment")
 
 
 def _resized_copy(src: Path, dst: Path, size: tuple[int, int], keep_exif: bool = True) -> Path:
