@@ -113,11 +113,13 @@ def test_pairs_file_round_trip(tmp_path):
         pairs.write_pairs([("a b.jpg", "c.jpg")], tmp_path / "x.txt")
 
 
-def _reference_neighbors(gps: dict, names: list[str], k: int) -> set[tuple[str, str]]:
+def _reference_neighbors(gps: dict, names: list[str], k: int, use_altitude: bool = False
+                         ) -> set[tuple[str, str]]:
     """k nearest by a local tangent-plane approximation (independent of the ECEF code)."""
     lat0 = math.radians(np.mean([gps[n][0] for n in names]))
     xyz = np.array([[math.radians(gps[n][1]) * 6378137.0 * math.cos(lat0),
-                     math.radians(gps[n][0]) * 6378137.0, gps[n][2]] for n in names])
+                     math.radians(gps[n][0]) * 6378137.0, gps[n][2] if use_altitude else 0.0]
+                    for n in names])
     out = set()
     for i in range(len(names)):
         d = np.linalg.norm(xyz - xyz[i], axis=1)
@@ -143,6 +145,20 @@ def test_gps_pairs_on_real_exif():
     ref = _reference_neighbors(gps, FIRST10, 9)
     assert set(near) < ref and ("IMG_9354.jpg", "IMG_9355.jpg") in near
     assert ("IMG_9354.jpg", "IMG_9363.jpg") not in near
+
+
+def test_gps_pairs_ignore_drifting_altitude_by_default():
+    """Horizontal neighbours by default; 3-D only when asked (EXIF altitude drifts on drones)."""
+    names = [f"{i}.jpg" for i in range(4)]
+    # a row of cameras 8-12 m apart whose altitude jumps by 30 m after the second one
+    north = [0.0, 10.0, 18.0, 30.0]
+    gps = {n: (30.0 + north[i] / 111_000, -98.0, 300.0 + (30.0 if i >= 2 else 0.0))
+           for i, n in enumerate(names)}
+    flat = set(pairs.from_gps(Path("."), names, num_neighbors=1, gps=gps))
+    assert flat == _reference_neighbors(gps, names, 1) and ("1.jpg", "2.jpg") in flat
+    tall = set(pairs.from_gps(Path("."), names, num_neighbors=1, gps=gps, use_altitude=True))
+    assert tall == _reference_neighbors(gps, names, 1, use_altitude=True)
+    assert ("1.jpg", "2.jpg") not in tall
 
 
 @needs_data

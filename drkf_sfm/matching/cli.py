@@ -22,6 +22,9 @@ def register(subparsers) -> None:
                    help="gps: neighbours per image (0: all within --radius; default 20)")
     p.add_argument("--radius", type=float, default=None, metavar="METRES",
                    help="gps: only pair cameras closer than this")
+    p.add_argument("--use-altitude", action="store_true",
+                   help="gps: 3-D distances with the EXIF altitude (default: horizontal, since "
+                        "drone altitude drifts over a flight)")
     p.add_argument("--overlap", type=int, default=10, help="sequential: window (default 10)")
     p.set_defaults(func=run_pairs)
 
@@ -44,7 +47,7 @@ def run_pairs(args: argparse.Namespace) -> int:
     from .pairs import main
 
     main(args.images, args.output, strategy=args.strategy, num_neighbors=args.num_neighbors,
-         radius_m=args.radius, overlap=args.overlap)
+         radius_m=args.radius, overlap=args.overlap, use_altitude=args.use_altitude)
     return 0
 
 

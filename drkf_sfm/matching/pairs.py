@@ -105,11 +105,15 @@ def nearest_neighbors(xyz: np.ndarray, num_neighbors: int | None, radius_m: floa
 
 def from_gps(image_dir: Path, names: list[str], num_neighbors: int | None = 20,
              radius_m: float | None = None, *, overlap: int = 10,
-             gps: dict | None = None) -> list[Pair]:
+             gps: dict | None = None, use_altitude: bool = False) -> list[Pair]:
     """Pairs of GPS nearest neighbours: each image with its ``num_neighbors`` nearest camera
-    positions (3-D, WGS84 -> ECEF), only those within ``radius_m`` if given.
+    positions, only those within ``radius_m`` if given.
 
-    Altitude counts only when every image has one. Images without GPS are paired with all
+    Distances are horizontal (positions put on the ellipsoid, WGS84 -> ECEF) by default: the
+    barometric EXIF altitude of consumer drones drifts by tens of metres over one flight (about
+    100 m on caliterra), and for a survey camera the ground footprints overlap by horizontal
+    offset. ``use_altitude`` measures in 3-D instead (orbits or multi-height flights with good
+    heights); altitude then counts only when every image has one. Images without GPS are paired with all
     others (<= 100 images) or with their ``overlap`` sequential neighbours; with fewer than two
     GPS positions the whole set falls back the same way. ``gps``: precomputed ``read_gps``.
     """
@@ -127,7 +131,7 @@ def from_gps(image_dir: Path, names: list[str], num_neighbors: int | None = 20,
         return exhaustive(names) if len(names) <= EXHAUSTIVE_FALLBACK_MAX else sequential(names, overlap)
     pos = np.array([gps[names[i]] if gps[names[i]][2] is not None else (*gps[names[i]][:2], np.nan)
                     for i in located], np.float64)
-    if np.isnan(pos[:, 2]).any():
+    if not use_altitude or np.isnan(pos[:, 2]).any():
         pos[:, 2] = 0.0  # mixing heights with missing ones would distort distances
     idx = {(located[i], located[j]) for i, j in nearest_neighbors(wgs84_to_ecef(pos), num_neighbors, radius_m)}
     if missing:
@@ -194,7 +198,8 @@ def read_pairs(path: Path) -> list[Pair]:
 
 def main(image_dir: Path, output: Path, strategy: str = "gps", num_neighbors: int | None = 20,
          radius_m: float | None = None, overlap: int = 10,
-         image_list: list[str] | None = None, gps: dict | None = None) -> Path:
+         image_list: list[str] | None = None, gps: dict | None = None,
+         use_altitude: bool = False) -> Path:
     """Write the pairs of the images in ``image_dir`` (or ``image_list``, names relative to
     it, in that order) chosen by ``strategy`` to ``output``. ``gps``: precomputed positions
     (name -> (lat, lon, alt) or None) for the ``gps`` strategy, else read from EXIF."""
@@ -209,7 +214,8 @@ def main(image_dir: Path, output: Path, strategy: str = "gps", num_neighbors: in
     elif strategy == "sequential":
         pairs = sequential(names, overlap)
     else:
-        pairs = from_gps(image_dir, names, num_neighbors, radius_m, overlap=overlap, gps=gps)
+        pairs = from_gps(image_dir, names, num_neighbors, radius_m, overlap=overlap, gps=gps,
+                         use_altitude=use_altitude)
     write_pairs(pairs, output, quote_special=True)
     logger.info(f"{len(pairs)} {strategy} pairs of {len(names)} images -> {output}")
     return Path(output)
