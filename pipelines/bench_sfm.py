@@ -494,7 +494,8 @@ def _stages(t: Mapping[str, Any]) -> str:
     for s in STAGES:
         if s in t:
             v = t[s]
-            parts.append(f"{s} {v:.0f}" if isinstance(v, (int, float)) else f"{s} ({v})")
+            if v is not None:
+                parts.append(f"{s} {v:.0f}" if isinstance(v, (int, float)) else f"{s} ({v})")
     return ", ".join(parts) or "-"
 
 

@@ -95,12 +95,16 @@ def test_rerun_skips_finished_stages(run, monkeypatch):
     monkeypatch.setattr(match, "main", fail)
     monkeypatch.setattr(database, "import_features", fail)
     monkeypatch.setattr(mapping, "run_mapping", fail)
+    first = json.loads((run["out"] / "report.json").read_text())["timings_s"]
     rec = reconstruct.main(run["images"], run["out"], features=FEATURES, pairs="gps",
                            num_neighbors=7, max_keypoints=MAX_KEYPOINTS, device="cpu")
     assert rec.num_reg_images() == len(SUBSET)
-    timings = json.loads((run["out"] / "report.json").read_text())["timings_s"]
-    assert timings["map"] == timings["extract"] == "skipped (done)"
-    assert json.loads((run["out"] / "report.json").read_text())["georegistration"]["registered"]
+    again = json.loads((run["out"] / "report.json").read_text())
+    # skipped stages keep the time they took when they ran
+    assert set(again["resumed_stages"]) == {"extract", "pairs", "match", "import", "map"}
+    for stage in again["resumed_stages"]:
+        assert again["timings_s"][stage] == first[stage] and first[stage] >= 0
+    assert again["georegistration"]["registered"]
 
 
 def test_rerun_with_other_feature_settings_is_refused(run):

@@ -2,9 +2,12 @@
 
 Everything metric happens in one local East-North-Up frame on the WGS84 ellipsoid whose
 origin is the per-component median of the images' GPS (lat, lon, alt). The same origin is
-used for the pose priors written into the database, so a model mapped with priors already
-sits in this frame; the robust Sim3 here then only refines it (and does the whole job for a
-model mapped without priors).
+used for the pose priors written into the database, so a model mapped with priors starts out
+close to this frame, but not in it: it is pulled towards the priors' own errors (on consumer
+drones the EXIF altitude drifts by tens of metres over a flight, which tilts a model fitted to
+it). So every model, with or without priors, goes through the robust Sim3 fit here, and for
+nadir surveys through the levelling step (``vertical="auto"``) that takes "down" from the
+cameras' viewing directions instead of from GPS altitude.
 """
 
 from __future__ import annotations
@@ -203,10 +206,8 @@ def _level_sim3(sim: pycolmap.Sim3d, centres: np.ndarray, views: np.ndarray,
 def georegister(rec: pycolmap.Reconstruction, gps: Mapping[str, LLA | None],
                 origin: LLA | None = None, max_error: float = 15.0,
                 min_common_images: int = 3, vertical: str = "auto") -> GeoResult:
-    """Align ``rec`` in place to the GPS positions with a robust Sim3 (pycolmap LO-RANSAC).
-
-    The Sim3 comes from pycolmap's LO-RANSAC on the camera centres (inliers within
-    ``max_error`` metres, 2-3x the GPS error).
+    """Align ``rec`` in place to the GPS positions with a robust Sim3 (pycolmap LO-RANSAC on the
+    camera centres).
 
     ``max_error`` is the RANSAC inlier threshold in metres (2-3x the GPS error).
     ``vertical``: ``gps`` fits all three GPS axes; ``level`` takes the cameras' mean viewing

@@ -136,17 +136,26 @@ class _State:
 
 
 class _Timer:
-    def __init__(self) -> None:
+    """Seconds per stage. With a ``_State``, times are kept in state.json, so a resumed run
+    still reports what each stage it skipped took when it ran."""
+
+    def __init__(self, state: _State | None = None) -> None:
         self.timings: dict[str, Any] = {}
+        self.resumed: list[str] = []
+        self.state = state
 
     @contextlib.contextmanager
     def stage(self, name: str) -> Iterator[None]:
         t0 = time.perf_counter()
         yield
         self.timings[name] = round(time.perf_counter() - t0, 2)
+        if self.state is not None:  # written to disk with the stage's mark()
+            self.state.data.setdefault("timings_s", {})[name] = self.timings[name]
 
     def skip(self, name: str) -> None:
-        self.timings[name] = "skipped (done)"
+        recorded = self.state.data.get("timings_s", {}) if self.state is not None else {}
+        self.timings[name] = recorded.get(name)
+        self.resumed.append(name)
         logger.info("[%s] already done, skipped", name)
 
 
@@ -187,7 +196,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
 
     with timer.stage("report"):
         report.write_figures(rec, geo, output_dir)
-    rep = report.build_report(rec, len(gps), geo, timer.timings, settings)
+    rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
     report.write_json(output_dir / "report.json", rep)
     logger.info("[report] %s", output_dir / "report.json")
     return rec
@@ -246,7 +255,7 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
                         + ", ".join(f"{k}={old[k]}" for k in changed)
                         + "); pass --overwrite or choose another --output")
     state.data["settings"] = settings
-    timer = _Timer()
+    timer = _Timer(state)
 
     # 1. features. Unreadable or too small photos are skipped there with a warning each.
     key = _digest(names, settings["features"], max_keypoints, resize_max)

@@ -6,7 +6,7 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pycolmap
@@ -40,13 +40,16 @@ def model_stats(rec: pycolmap.Reconstruction | None, num_images: int) -> dict[st
 
 def build_report(rec: pycolmap.Reconstruction | None, num_images: int,
                  geo: GeoResult | None, timings: Mapping[str, Any],
-                 settings: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The content of report.json."""
+                 settings: Mapping[str, Any] | None = None,
+                 resumed: Sequence[str] = ()) -> dict[str, Any]:
+    """The content of report.json. ``timings`` holds seconds per stage; a stage in ``resumed``
+    was done by an earlier run (its time is from then, None if unknown)."""
     report = model_stats(rec, num_images)
     if geo is not None:
         report["georegistration"] = geo.to_dict()
         report["gps_residuals"] = geo.stats()
     report["timings_s"] = dict(timings)
+    report["resumed_stages"] = list(resumed)
     if settings:
         report["settings"] = dict(settings)
     return report
