@@ -170,6 +170,21 @@ def test_model_extractor_plumbing(monkeypatch):
         assert out["keypoints"].dtype == np.float32
 
 
+def test_model_fingerprint_follows_the_weights(tmp_path):
+    """On-disk benchmark caches are keyed by it: retrained weights must not reuse old features."""
+    from drkf_sfm import models
+
+    torch.manual_seed(0)
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    models.save_model(models.build_model("base"), a)
+    models.save_model(models.build_model("base"), b)
+    fa = extractors.get_extractor(str(a), max_keypoints=100, device="cpu").fingerprint
+    assert fa == extractors.get_extractor(str(a), max_keypoints=100, device="cpu").fingerprint
+    assert fa != extractors.get_extractor(str(b), max_keypoints=100, device="cpu").fingerprint
+    assert fa != extractors.get_extractor(str(a), max_keypoints=50, device="cpu").fingerprint
+    assert extractors.get_extractor("sift", max_keypoints=100).fingerprint == "sift-n100"
+
+
 # ---------------------------------------------------------------- resizing
 
 def test_resize_and_rescale_mapping():

@@ -927,7 +927,9 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
         return sizes[name]
 
     for name, extractor in resolved:
-        cache = FeatureCache(extractor, output / "cache" / f"{_safe(name)}-n{max_keypoints}", root)
+        # keyed by what the extractor computes: a retrained model gets a fresh cache
+        fingerprint = getattr(extractor, "fingerprint", f"{name}-n{max_keypoints}")
+        cache = FeatureCache(extractor, output / "cache" / _safe(fingerprint), root)
         records = []
         bar = tqdm(pairs, desc=f"{name:>12s}", unit="pair", disable=not progress)
         for i, p in enumerate(bar):
@@ -954,7 +956,7 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
         entry = summarize(records, bin_deg)
         entry.update({
             "time_per_image_s": round(float(np.mean(cache.times)), 4) if cache.times else None,
-            "bev": str(root / BEV_JSON), "bev_sha1": bev_digest,
+            "bev": str(root / BEV_JSON), "bev_sha1": bev_digest, "features": fingerprint,
             "settings": {"max_keypoints": max_keypoints, "matcher": "mutual_nn",
                          "ransac": "pycolmap.estimate_essential_matrix, "
                                    f"{pose.RANSAC_MAX_ERROR_PX} px, seed {pose.RANSAC_SEED}",

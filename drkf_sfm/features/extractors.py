@@ -19,6 +19,7 @@ with unit L2 norm, sorted by decreasing score with a deterministic tie-break, at
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import importlib.util
 import io
 from pathlib import Path
@@ -83,6 +84,12 @@ class Extractor:
     def _extract(self, gray: np.ndarray) -> dict[str, np.ndarray]:
         raise NotImplementedError
 
+    @property
+    def fingerprint(self) -> str:
+        """Short id of what this extractor computes, for on-disk caches: name and budget, plus
+        a digest of the weights for models (so a retrained ``drkf`` never reuses stale files)."""
+        return f"{self.name}-n{self.max_keypoints}"
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, max_keypoints={self.max_keypoints})"
 
@@ -91,13 +98,21 @@ class ModelExtractor(Extractor):
     """A drkf_sfm network (or MOFA) with an ``extract`` method, run on ``device``."""
 
     def __init__(self, model: torch.nn.Module, name: str, max_keypoints: int = 4096,
-                 device: str = "auto"):
+                 device: str = "auto", weights: str | Path | None = None):
         super().__init__(max_keypoints)
+        self.weights = Path(weights) if weights else None
         self.device = resolve_device(device)
         self.model = model.eval().to(self.device)
         self.name = name
         cfg = getattr(getattr(model, "model", model), "cfg", None)
         self.descriptor_dim = int(getattr(cfg, "desc_dim", 0))
+
+    @property
+    def fingerprint(self) -> str:
+        if self.weights is None or not self.weights.is_file():
+            return super().fingerprint
+        digest = hashlib.sha1(self.weights.read_bytes()).hexdigest()[:10]
+        return f"{Path(self.name).stem}-n{self.max_keypoints}-{digest}"
 
     @torch.no_grad()
     def _extract(self, gray: np.ndarray) -> dict[str, np.ndarray]:
@@ -244,10 +259,11 @@ def _load(weights: str, device: str):
 # name -> (what must be installed, factory(max_keypoints, device))
 def _model_factory(weights: str, mofa: bool = False):
     def make(max_keypoints: int, device: str, name: str) -> Extractor:
-        from ..models import MOFA
+        from ..models import MOFA, WEIGHTS_DIR
 
         model = _load(weights, device)
-        return ModelExtractor(MOFA(model) if mofa else model, name, max_keypoints, device)
+        return ModelExtractor(MOFA(model) if mofa else model, name, max_keypoints, device,
+                              weights=WEIGHTS_DIR / f"{weights}.pt")
     return make
 
 
@@ -310,7 +326,7 @@ def get_extractor(name: str, max_keypoints: int = 4096, device: str = "auto") ->
         path = Path(name).expanduser()
         if not path.is_file():
             raise UserError(f"weights file {path} does not exist")
-        return ModelExtractor(_load(str(path), device), str(path), max_keypoints, device)
+        return ModelExtractor(_load(str(path), device), str(path), max_keypoints, device, weights=path)
     if name not in _REGISTRY:
         check_extractor(name)
     return _REGISTRY[name](max_keypoints, device, name)
