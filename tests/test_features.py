@@ -170,6 +170,28 @@ def test_model_extractor_plumbing(monkeypatch):
         assert out["keypoints"].dtype == np.float32
 
 
+class _ArgmaxModel(torch.nn.Module):
+    """Stand-in network: one keypoint at the brightest pixel (ties: the mean of them)."""
+
+    def extract(self, image, max_keypoints=4096):
+        img = image[0, 0]
+        ys, xs = torch.nonzero(img == img.max(), as_tuple=True)
+        kp = torch.stack([xs.float().mean(), ys.float().mean()])[None]
+        return {"keypoints": kp, "scores": torch.ones(1), "descriptors": torch.ones(1, 4)}
+
+
+@pytest.mark.parametrize("upsample", [1.0, 1.5, 2.0])
+def test_upsampled_network_keypoints_map_back(upsample):
+    img = np.zeros((48, 64), np.uint8)
+    img[20, 10] = 255
+    ex = extractors.ModelExtractor(_ArgmaxModel(), "argmax", device="cpu", upsample=upsample)
+    np.testing.assert_allclose(ex(img)["keypoints"][0], [10, 20], atol=0.3)
+    # the cap on the enlarged size: a frame already at the cap is not enlarged
+    big = np.zeros((10, extractors.MAX_NETWORK_SIDE), np.uint8)
+    big[5, 1234] = 255
+    np.testing.assert_allclose(ex(big)["keypoints"][0], [1234, 5], atol=1e-6)
+
+
 def test_model_fingerprint_follows_the_weights(tmp_path):
     """On-disk benchmark caches are keyed by it: retrained weights must not reuse old features."""
     from drkf_sfm import models

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from ..errors import UserError
-from .confs import CONF_NAMES
+from .confs import CONF_NAMES, UPSAMPLE
 
 
 class ExtractorUnavailable(UserError):
@@ -94,12 +94,20 @@ class Extractor:
         return f"{type(self).__name__}(name={self.name!r}, max_keypoints={self.max_keypoints})"
 
 
+MAX_NETWORK_SIDE = 3200  # never enlarge beyond this long side (memory on large frames)
+
+
 class ModelExtractor(Extractor):
-    """A drkf_sfm network (or MOFA) with an ``extract`` method, run on ``device``."""
+    """A drkf_sfm network (or MOFA) with an ``extract`` method, run on ``device``, on the image
+    enlarged by ``upsample`` (capped at ``MAX_NETWORK_SIDE``, never shrunk)."""
 
     def __init__(self, model: torch.nn.Module, name: str, max_keypoints: int = 4096,
-                 device: str = "auto", weights: str | Path | None = None):
+                 device: str = "auto", weights: str | Path | None = None,
+                 upsample: float = UPSAMPLE):
         super().__init__(max_keypoints)
+        if not upsample >= 1.0:
+            raise UserError(f"upsample must be at least 1, not {upsample}")
+        self.upsample = float(upsample)
         self.weights = Path(weights) if weights else None
         self.device = resolve_device(device)
         self.model = model.eval().to(self.device)
@@ -112,14 +120,20 @@ class ModelExtractor(Extractor):
         if self.weights is None or not self.weights.is_file():
             return super().fingerprint
         digest = hashlib.sha1(self.weights.read_bytes()).hexdigest()[:10]
-        return f"{Path(self.name).stem}-n{self.max_keypoints}-{digest}"
+        return f"{Path(self.name).stem}-n{self.max_keypoints}-x{self.upsample:g}-{digest}"
 
     @torch.no_grad()
     def _extract(self, gray: np.ndarray) -> dict[str, np.ndarray]:
+        h, w = gray.shape
+        factor = max(1.0, min(self.upsample, MAX_NETWORK_SIDE / max(h, w)))
+        if factor > 1.0:
+            gray = cv2.resize(gray, (round(w * factor), round(h * factor)), interpolation=cv2.INTER_LINEAR)
         image = torch.from_numpy(gray).to(self.device, torch.float32).div_(255.0)[None, None]
         out = self.model.extract(image, max_keypoints=self.max_keypoints)
-        return finalize(*(out[k].detach().cpu().numpy() for k in ("keypoints", "scores", "descriptors")),
-                        self.max_keypoints)
+        kp, scores, desc = (out[k].detach().cpu().numpy() for k in ("keypoints", "scores", "descriptors"))
+        if factor > 1.0:  # pixel centres: x_image + 0.5 = (x_network + 0.5) / scale
+            kp = (kp + 0.5) / np.array([gray.shape[1] / w, gray.shape[0] / h], np.float32) - 0.5
+        return finalize(kp, scores, desc, self.max_keypoints)
 
 
 class OpenCVExtractor(Extractor):
