@@ -40,9 +40,9 @@ from drkf_sfm.train.validate import keypoint_mma
 RECIPES = {
     # base from scratch; students start from base (see README, "Training"); ablation runs are short
     "cpu": dict(base_iterations=2000, student_iterations=600, ablation_iterations=300,
-                batch_size=8, crop=160, threads=1),
+                batch_size=8, crop=160, threads=2, fine_detector=True),
     "gpu": dict(base_iterations=20000, student_iterations=10000, ablation_iterations=5000,
-                batch_size=16, crop=256, threads=8),
+                batch_size=16, crop=256, threads=8, fine_detector=True),
 }
 
 
@@ -88,14 +88,17 @@ def main() -> None:
     p.add_argument("--output", type=Path, default=Path("runs"))
     p.add_argument("--images", type=Path, nargs="*", default=[], help="extra training folders")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, help="CPU threads (default: the recipe's)")
     p.add_argument("--only", help="train just this run of the plan (to run stages in parallel)")
     p.add_argument("--ablation", action="store_true", help="also train rkf, dbase and fusion variants")
     p.add_argument("--ship", action="store_true", help="copy base and drkf weights into the package")
     args = p.parse_args()
 
-    recipe = RECIPES[args.recipe]
-    common = {"batch_size": recipe["batch_size"], "crop": recipe["crop"], "threads": recipe["threads"],
-              "device": args.device}
+    recipe = dict(RECIPES[args.recipe])
+    if args.threads:
+        recipe["threads"] = args.threads
+    common = {k: recipe[k] for k in ("batch_size", "crop", "threads", "fine_detector")}
+    common["device"] = args.device
     dirs = default_train_dirs() + list(args.images)
     train_images = load_images(dirs, split="train")
     val_images = load_images(dirs, split="val")
