@@ -114,11 +114,14 @@ def test_distilled_stage_runs_with_mofa_teacher(tmp_path):
 
 def test_init_from_trained_weights_starts_as_that_network(tmp_path):
     """Students start exactly as the base (RKF branches (1,0,..), new detector branch silent)."""
-    base = build_model("base").eval()
-    path = save_model(base, tmp_path / "base.pt")
+    full = build_model("base").eval()
+    plain = build_model("base", fine_detector=False).eval()
     x = torch.rand(1, 1, 64, 64)
-    for stage, extra in (("drkf", {"teacher": str(path)}), ("base", {"fine_detector": True})):
-        tr = make_trainer(tmp_path, stage=stage, init=str(path), **extra)
+    for stage, base, extra in (("drkf", full, {}), ("base", plain, {"fine_detector": True})):
+        path = save_model(base, tmp_path / f"{stage}-init.pt")
+        if stage == "drkf":
+            extra["teacher"] = str(path)
+        tr = make_trainer(tmp_path / stage, stage=stage, init=str(path), **extra)
         with torch.no_grad():
             a, b = tr.model.eval().dense(x), base.dense(x)
         torch.testing.assert_close(a["descriptors"], b["descriptors"], atol=1e-6, rtol=0)

@@ -10,7 +10,7 @@ per cell that pixel-shuffle into a full-resolution score map (the shape the pape
 score distillation uses). Scores are sigmoid(logits). Optionally (``fine_detector``) a small
 full-resolution branch on the first block's features adds to those logits, since the 1/8
 features alone must encode where inside its cell a keypoint lies (XFeat feeds raw pixels to its
-keypoint head for the same reason); it is off in the shipped recipe (see NetConfig).
+keypoint head for the same reason); the shipped recipe uses it (README, "Training ablation").
 """
 
 from __future__ import annotations
@@ -39,9 +39,9 @@ class NetConfig:
     # (channels, number of 3x3 convs) per scale 1, 1/2, 1/4, 1/8
     stages: list = field(default_factory=lambda: [(8, 1), (16, 1), (32, 2), (96, 3)])
     desc_dim: int = 128
-    # Full-resolution branch of the detector (see module docstring). Off in the shipped recipe:
-    # after 250 iterations it had not improved keypoint accuracy, and no longer run fit.
-    fine_detector: bool = False
+    # Full-resolution branch of the detector (see module docstring), on in the shipped recipe:
+    # trained from scratch with it, base's aerial rotated MMA@3 rose from 0.32 to 0.38 (4 images).
+    fine_detector: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="training image folders (default: ../shared/datasets/{seneca,lewis}/images)")
     p.add_argument("--teacher", default="", help="trained base weights; MOFA of it is the teacher")
     p.add_argument("--init", default="", help="start from these trained weights (students: the base)")
-    p.add_argument("--fine-detector", action="store_true", help="add the full-resolution detector branch")
+    p.add_argument("--fine-detector", action=argparse.BooleanOptionalAction, default=d.fine_detector,
+                   help="the full-resolution detector branch (default on)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or auto")
     for name in ("iterations", "batch_size", "crop", "threads", "seed", "checkpoint_every"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name))

@@ -44,7 +44,7 @@ class TrainConfig:
     fusion: str = "learned"
     fusion_init: str = "asym"
     n_rot: int = 4
-    fine_detector: bool = False
+    fine_detector: bool = True
     desc_loss: str = "infonce"
     lambda1: float = 1.0
     lambda2: float = 1.0
@@ -98,7 +98,8 @@ class Trainer:
         """Start from trained (deployed) weights. RKF layers get branch weights (1, 0, ..., 0), so
         the student starts as exactly that network and learns the rotated branches from there."""
         missing, unexpected = self.model.load_state_dict(load_model(weights).state_dict(), strict=False)
-        new_fine = [k for k in missing if k.startswith("fine.")]
+        # a branch_weight is missing whenever an RKF student loads base weights: not a new branch
+        new_fine = [k for k in missing if k.startswith("fine.") and not k.endswith("branch_weight")]
         if unexpected or any(not k.endswith("branch_weight") for k in set(missing) - set(new_fine)):
             raise ValueError(f"{weights} does not fit stage {self.cfg.stage}: {missing or unexpected}")
         with torch.no_grad():
