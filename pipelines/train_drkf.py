@@ -8,9 +8,10 @@ L_ori + lambda2 * L_dis, starting from the base weights (branch weights (1, 0, 0
 deploy() (fold the RKF branches) and save. ``--ablation`` also trains, from the same start and
 for the same budget, ``dbase`` (base distilled from MOFA) and ``base-ft`` (no distillation: the
 control for the extra iterations), and from scratch at a short budget ``base-short`` against the
-RKF fusion variants ``rkf-asym`` (learned, init (1, .1, .1, .1)) and ``rkf-sum`` (the paper's
-sum); ``rkf-equal`` (learned, equal init) is in the plan but not in the default ablation. Every stage resumes from its checkpoint, so re-running the same
-command continues an interrupted recipe; ``--only NAME`` runs one stage (to run several at once).
+RKF fusion variants ``rkf-asym`` (learned, init (1, .1, .1, .1)), ``rkf-equal`` (learned, equal
+init) and ``rkf-sum`` (the paper's sum). Every stage resumes from its checkpoint, so re-running
+the same command continues an interrupted recipe; ``--only NAME`` runs one stage (to run several
+at once).
 
 ``--ship`` copies the deployed ``base`` and ``drkf`` weights into drkf_sfm/models/weights/ and
 writes the model card with the held-out validation metric of each run.
@@ -66,7 +67,7 @@ def stage_plan(recipe: dict, teacher: str) -> dict[str, tuple[str, dict]]:
 
 
 SHIPPED = ("base", "drkf")
-ABLATION = ("dbase", "base-ft", "base-short", "rkf-asym", "rkf-sum")
+ABLATION = ("dbase", "base-ft", "base-short", "rkf-asym", "rkf-equal", "rkf-sum")
 
 
 def run_stage(name: str, stage: str, root: Path, common: dict, images, **over) -> Path:

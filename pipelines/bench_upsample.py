@@ -1,0 +1,50 @@
+"""How much does enlarging the input help a network's keypoints? The aerial homography benchmark
+for one model at several upsampling factors (``features/confs.py:UPSAMPLE`` is the default).
+
+    python pipelines/bench_upsample.py [--features drkf] [--factors 1 1.5 2] [--max-images 4]
+
+Prints one row per split and factor (MMA at 1/3/5/10 px, matches, seconds per view) and writes
+``OUTPUT/results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from drkf_sfm.bench.evaluate import evaluate  # noqa: E402
+from drkf_sfm.features.extractors import ModelExtractor, get_extractor  # noqa: E402
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--features", default="drkf", help="a project conf or a .pt weights file")
+    p.add_argument("--factors", type=float, nargs="+", default=[1.0, 1.5, 2.0])
+    p.add_argument("--max-images", type=int, default=4)
+    p.add_argument("--dataset", default="aerial")
+    p.add_argument("--cache-dir", default="outputs/hom25/cache")
+    p.add_argument("--output", default="outputs/bench_upsample")
+    p.add_argument("--device", default="cpu")
+    args = p.parse_args()
+
+    base = get_extractor(args.features, device=args.device)
+    if not isinstance(base, ModelExtractor):
+        raise SystemExit(f"{args.features} is not one of the project's networks")
+    methods = []
+    for f in args.factors:
+        ex = ModelExtractor(base.model, f"{args.features} x{f:g}", base.max_keypoints, args.device,
+                            weights=base.weights, upsample=f)
+        methods.append((ex.name, ex))
+    res = evaluate(args.dataset, "both", methods, output=args.output, max_images=args.max_images,
+                   cache_dir=args.cache_dir, device=args.device, plot=False)
+    print("| split | method | MMA@1/3/5/10 | matches | s/view |\n|---|---|---|---|---|")
+    for split, v in res["splits"].items():
+        for name, r in v["methods"].items():
+            mma = "/".join(f"{r['mma'][str(t)]:.2f}" for t in (1, 3, 5, 10))
+            print(f"| {split} | {name} | {mma} | {r['mean_matches']:.0f} | {r['time_per_image_s']:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
