@@ -31,11 +31,11 @@ CONF_NAMES = {
 # The project's networks, whose conf also records the upsampling they run at.
 MODEL_CONFS = ("drkf", "drkf-mofa", "base", "rkf", "mofa")
 
-# A network sees the image enlarged by this factor (keypoints are mapped back), as COLMAP's SIFT
-# starts from an upsampled octave: the detector and descriptor grids step 8 px at network scale,
-# so x2 halves the step in image pixels. Chosen by measurement (README, "Results": keypoint
-# accuracy at 1-3 px roughly doubles on the aerial benchmark), at 4x the compute.
-UPSAMPLE = 2.0
+# A network can see the image enlarged by this factor (keypoints are mapped back), as COLMAP's
+# SIFT starts from an upsampled octave. With the full-resolution detector branch it no longer
+# pays: on the aerial benchmark x2 matched x1 at 1 px and lost at 5-10 px, at 4x the compute
+# (README, "Upsampled input"; pipelines/bench_upsample.py). Kept as an option.
+UPSAMPLE = 1.0
 
 
 def _slug(name: str) -> str:
