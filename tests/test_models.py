@@ -187,8 +187,9 @@ def test_shipped_weights_load_and_extract_on_a_real_image(name):
     assert out["keypoints"][:, 0].std() > 100 and out["keypoints"][:, 1].std() > 80
 
     # Trained, not random: against the same scene shifted by (21, 13) px (not a multiple of the
-    # 8-px cell), many mutual matches are correct; a random-weight network gets almost none.
-    # (Measured 0.42; with a cell-aligned shift it is 0.94: see README, "Known limits".)
+    # 8-px cell), most mutual matches are correct; a random-weight network gets almost none.
+    # (Measured 0.81, 0.97 with a cell-aligned shift; the v1 weights without the full-resolution
+    # detector branch got 0.42: see README, "Known limits".)
     def precision(m):
         a = m.extract(x[..., :448, :608], max_keypoints=1024)
         b = m.extract(x[..., 13:461, 21:629], max_keypoints=1024)
@@ -199,5 +200,5 @@ def test_shipped_weights_load_and_extract_on_a_real_image(name):
         return (err < 3).float().mean().item()
 
     torch.manual_seed(0)
-    assert precision(model) > 0.3
+    assert precision(model) > 0.6
     assert precision(build_model("base").eval()) < 0.1
