@@ -16,7 +16,8 @@ at once).
 ``--ship`` copies the deployed ``base`` and ``drkf`` weights into drkf_sfm/models/weights/ and
 writes the model card with the held-out validation metric of each run.
 
-Recipes: ``cpu`` sizes the run for a 2-core machine (about an hour for base + drkf);
+Recipes: ``cpu`` sizes the run for a 2-core machine (base + drkf about 30 min at 2 threads,
+about 70 min of training in all with ``--ablation``);
 ``gpu`` trains 8x longer on bigger batches and crops (use ``--device cuda``).
 """
 
