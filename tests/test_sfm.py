@@ -288,3 +288,14 @@ def test_import_without_priors_and_bad_camera_mode(tmp_path):
     with pytest.raises(UserError, match="camera mode"):
         database.import_features(images, tmp_path / "db2.db", feats, matches, pairs,
                                  camera_mode="auto")
+
+
+def test_suspect_images_flag_far_off_cameras_only():
+    """One camera 600 m from its GPS among ones within ~10 m is flagged (seneca had one)."""
+    res = {f"{i}.jpg": (2.0 + i % 5, 1.0) for i in range(40)}
+    res["bad.jpg"] = (597.6, 70.0)
+    res["edge.jpg"] = (60.0, 3.0)   # far for this survey, but under the 100 m floor
+    geo = georef.GeoResult((0.0, 0.0, 0.0), True, residuals=res)
+    assert geo.suspects() == ["bad.jpg"]
+    assert geo.to_dict()["suspect_images"] == ["bad.jpg"]
+    assert georef.GeoResult(None, False).suspects() == []

@@ -23,6 +23,9 @@ logger = logging.getLogger(__name__)
 
 LLA = tuple[float, float, float]
 
+# A camera this far from its GPS after registration (and 10x the median residual) is flagged.
+SUSPECT_MIN_M = 100.0
+SUSPECT_FACTOR = 10.0
 CRS_DESCRIPTION = "local ENU (x east, y north, z up; metres), WGS84 ellipsoid"
 
 # A track whose second singular value is below this fraction of the first is treated as a
@@ -107,6 +110,16 @@ class GeoResult:
                          "max": float(np.max(r[:, k]))}
         return out
 
+    def suspects(self, min_m: float = SUSPECT_MIN_M, factor: float = SUSPECT_FACTOR) -> list[str]:
+        """Images whose camera sits implausibly far from its GPS after registration (horizontal
+        residual above both ``min_m`` and ``factor`` x the median): a wrong registration (e.g.
+        repetitive texture) or a GPS glitch, worth a look either way. Worst first."""
+        if not self.residuals:
+            return []
+        limit = max(min_m, factor * float(np.median([h for h, _ in self.residuals.values()])))
+        bad = [n for n, (h, _) in self.residuals.items() if h > limit]
+        return sorted(bad, key=lambda n: -self.residuals[n][0])
+
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"registered": self.registered, "reason": self.reason,
                              "num_images_with_gps": self.num_gps}
@@ -124,6 +137,7 @@ class GeoResult:
             d["residuals"] = self.stats()
             d["per_image"] = {n: {"horizontal_m": h, "vertical_m": v}
                               for n, (h, v) in sorted(self.residuals.items())}
+            d["suspect_images"] = self.suspects()
         return d
 
 

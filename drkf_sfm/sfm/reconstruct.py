@@ -190,6 +190,11 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                         "median %.1f m, vertical median %.1f m", geo.num_inliers,
                         len(geo.residuals), s["horizontal_m"]["median"],
                         s["vertical_m"]["median"])
+            bad = geo.suspects()
+            if bad:
+                logger.warning("warning: %d image(s) sit far from their GPS after registration "
+                               "(likely misregistered, or a GPS glitch): %s", len(bad),
+                               ", ".join(f"{n} ({geo.residuals[n][0]:.0f} m)" for n in bad[:5]))
     elif rec is not None:
         geo = georef.GeoResult(None, False, "no image has GPS")
         logger.warning("No image has GPS: the model is in an arbitrary frame and scale.")
