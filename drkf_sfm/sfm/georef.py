@@ -152,9 +152,11 @@ def residuals(rec: pycolmap.Reconstruction, gps_enu: Mapping[str, np.ndarray]
     return out
 
 
-# A survey counts as nadir (camera "down" = gravity) when every camera looks within this
-# angle of the mean viewing direction.
+# A survey counts as nadir (camera "down" = gravity) when at least NADIR_MIN_FRACTION of the
+# cameras look within this angle of their mean viewing direction. Not "every camera": on
+# seneca one misregistered camera, 77 degrees off, was enough to disable levelling.
 MAX_NADIR_SPREAD_DEG = 35.0
+NADIR_MIN_FRACTION = 0.9
 VERTICAL_MODES = ("auto", "level", "gps")
 
 
@@ -168,12 +170,18 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def nadir_down(rec: pycolmap.Reconstruction, names: Sequence[str]) -> np.ndarray | None:
-    """Mean viewing direction of the cameras if they all look roughly the same way, else None."""
+    """Mean viewing direction of the cameras if nearly all of them look roughly the same way
+    (``NADIR_MIN_FRACTION`` within ``MAX_NADIR_SPREAD_DEG``; the mean is then taken over those),
+    else None."""
     views = np.array([rec.find_image_with_name(n).viewing_direction() for n in names])
     down = views.mean(axis=0)
-    down /= np.linalg.norm(down)
-    spread = np.degrees(np.arccos(np.clip(views @ down, -1.0, 1.0))).max()
-    return down if spread <= MAX_NADIR_SPREAD_DEG else None
+    for _ in range(3):  # re-centre on the cameras that agree, so an outlier does not tilt it
+        down /= np.linalg.norm(down)
+        close = np.degrees(np.arccos(np.clip(views @ down, -1.0, 1.0))) <= MAX_NADIR_SPREAD_DEG
+        if close.mean() < NADIR_MIN_FRACTION:
+            return None
+        down = views[close].mean(axis=0)
+    return down / np.linalg.norm(down)
 
 
 def _ransac(max_error: float) -> pycolmap.RANSACOptions:
@@ -227,7 +235,7 @@ def georegister(rec: pycolmap.Reconstruction, gps: Mapping[str, LLA | None],
     ``vertical``: ``gps`` fits all three GPS axes; ``level`` takes the cameras' mean viewing
     direction as down and uses the GPS altitude only for the height offset (consumer GPS/baro
     altitude drifts by tens of metres and would otherwise roll the model about the flight
-    line); ``auto`` levels nadir surveys (all cameras within 35 deg of one direction).
+    line); ``auto`` levels nadir surveys (90 % of the cameras within 35 deg of one direction).
     Refuses, with a warning and ``registered=False``, when the registered cameras' GPS
     positions are too few or collinear.
     """
