@@ -18,7 +18,8 @@ writes the model card with the held-out validation metric of each run.
 
 Recipes: ``cpu`` sizes the run for a 2-core machine (base + drkf about 30 min at 2 threads,
 about 70 min of training in all with ``--ablation``);
-``gpu`` trains 8x longer on bigger batches and crops (use ``--device cuda``).
+``gpu`` trains 10x (base) to 17x (students) longer on bigger batches and crops (use
+``--device cuda``).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import json
 import os
 import platform
 import shutil
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -109,7 +111,7 @@ def main() -> None:
 
     teacher = str(args.output / "base" / "model.pt")
     plan = stage_plan(recipe, teacher)
-    names = [args.only] if args.only else ["base", "drkf", *(ABLATION if args.ablation else ())]
+    names = [args.only] if args.only else [*SHIPPED, *(ABLATION if args.ablation else ())]
     runs = {}
     for name in names:
         stage, over = plan[name]
@@ -132,11 +134,11 @@ def main() -> None:
         WEIGHTS_DIR.mkdir(parents=True, exist_ok=True)
         card = {"data": [os.path.relpath(d, Path(__file__).resolve().parents[1]) for d in dirs],
                 "recipe": args.recipe, "recipe_settings": recipe,
-                "command": "python pipelines/train_drkf.py --recipe cpu --ablation --ship",
+                "command": " ".join(["python", "pipelines/train_drkf.py", *sys.argv[1:]]),
                 "hardware": f"{platform.machine()} {platform.processor() or ''}, "
                             f"{torch.get_num_threads()} threads, device {args.device}",
                 "validation": metrics, "models": {}}
-        for name in ("base", "drkf"):
+        for name in SHIPPED:
             shutil.copyfile(runs[name], WEIGHTS_DIR / f"{name}.pt")
             meta = torch.load(runs[name], weights_only=True)["meta"]
             meta["config"] = {k: v for k, v in meta["config"].items() if k not in ("images", "output")}
