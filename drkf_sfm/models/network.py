@@ -40,7 +40,8 @@ class NetConfig:
     stages: list = field(default_factory=lambda: [(8, 1), (16, 1), (32, 2), (96, 3)])
     desc_dim: int = 128
     # Full-resolution branch of the detector (see module docstring), on in the shipped recipe:
-    # trained from scratch with it, base's aerial rotated MMA@3 rose from 0.32 to 0.38 (4 images).
+    # trained from scratch with it, base's held-out keypoint MMA@3 rose from 0.302 / 0.248
+    # (upright / rotated) to 0.342 / 0.296 (model card; README, "Training").
     fine_detector: bool = True
 
     def to_dict(self) -> dict:
