@@ -301,23 +301,24 @@ def test_suspect_images_flag_far_off_cameras_only():
     assert georef.GeoResult(None, False).suspects() == []
 
 
+def _turn_camera(rec: pycolmap.Reconstruction, name: str, R: np.ndarray) -> None:
+    """Give image ``name`` the world-to-camera rotation ``R``, keeping its centre."""
+    im = rec.find_image_with_name(name)
+    c = im.projection_center()
+    rec.frames[im.frame_id].rig_from_world = pycolmap.Rigid3d(np.hstack([R, (-R @ c)[:, None]]))
+
+
 def test_nadir_test_ignores_one_misregistered_camera_but_not_an_oblique_survey():
     enu = _two_strips()
     rec = _synthetic_model(enu)
+    names = sorted(im.name for im in rec.images.values())
     # one camera (as seneca's IMG_0482) registered looking 77 degrees off
-    im = rec.find_image_with_name("im5.jpg")
     tilt = pycolmap.Rotation3d(np.array([np.radians(77.0), 0.0, 0.0])).matrix()
-    R = tilt @ im.cam_from_world().rotation.matrix()
-    c = im.projection_center()
-    pose = pycolmap.Rigid3d(np.hstack([R, (-R @ c)[:, None]]))
-    rec.frames[im.frame_id].rig_from_world = pose
-    down = georef.nadir_down(rec, sorted(n.name for n in rec.images.values()))
+    _turn_camera(rec, "im5.jpg", tilt @ rec.find_image_with_name("im5.jpg").cam_from_world().rotation.matrix())
+    down = georef.nadir_down(rec, names)
     assert down is not None and np.degrees(np.arccos(-down[2])) < 1e-6  # the others' down
     # a survey whose cameras look two ways (half tilted 80 degrees) is not nadir
+    tilt = pycolmap.Rotation3d(np.array([0.0, np.radians(80.0), 0.0])).matrix()
     for i in range(1, len(enu) + 1, 2):
-        im = rec.find_image_with_name(f"im{i}.jpg")
-        tilt = pycolmap.Rotation3d(np.array([0.0, np.radians(80.0), 0.0])).matrix()
-        R = tilt @ np.diag([1.0, -1.0, -1.0])
-        c = im.projection_center()
-        rec.frames[im.frame_id].rig_from_world = pycolmap.Rigid3d(np.hstack([R, (-R @ c)[:, None]]))
-    assert georef.nadir_down(rec, sorted(n.name for n in rec.images.values())) is None
+        _turn_camera(rec, f"im{i}.jpg", tilt @ np.diag([1.0, -1.0, -1.0]))
+    assert georef.nadir_down(rec, names) is None
