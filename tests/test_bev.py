@@ -464,6 +464,47 @@ def test_build_and_evaluate_rendered_survey(tmp_path):
         assert missing[0] not in res2 and "sift" in res2
 
 
+def test_evaluation_resumes_from_pair_cache(tmp_path, monkeypatch):
+    """A second run (other output folder, shared cache) scores no pair again and agrees."""
+    images, fake = _fake_survey(tmp_path)
+    opts = bev.BuildOptions(min_dist=10, max_dist=30, bin_deg=30, pairs_per_bin=1, seed=0,
+                            min_covisible=20)
+    bev.build(images, tmp_path / "bev", opts, reconstruct=fake, plot=False)
+    kw = dict(max_keypoints=512, matcher=_matcher(), progress=False, plot=False,
+              cache_dir=tmp_path / "cache")
+    first = bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res1", **kw)["sift"]
+    assert first["pairs_reused_from_cache"] == 0 and first["n_pairs"] > 0
+
+    def no_ransac(*a, **k):
+        raise AssertionError("a cached pair was scored again")
+    monkeypatch.setattr(bev.pose, "estimate_relative_pose", no_ransac)
+    second = bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res2", **kw)["sift"]
+    assert second["pairs_reused_from_cache"] == first["n_pairs"]
+    for k in ("maa_rot", "maa_trans", "maa_both", "per_bin", "mean_matches"):
+        assert second[k] == first[k]
+    # a line cut short by an interruption is ignored, not fatal
+    cache_file = next((tmp_path / "cache").glob("*/pairs.jsonl"))
+    with open(cache_file, "a") as f:
+        f.write('{"key": "abc", "rec')
+    assert len(bev.PairCache(cache_file.parent, {}).records) == first["n_pairs"]
+
+
+def test_feature_cache_keys_on_picture_content(tmp_path):
+    calls = []
+
+    def extractor(img):
+        calls.append(img.mean())
+        return {"keypoints": np.zeros((1, 2)), "descriptors": np.ones((1, 4))}
+
+    for value in (10, 200):  # same name, other picture (another survey)
+        root = tmp_path / f"survey{value}"
+        root.mkdir()
+        cv2.imwrite(str(root / "a.png"), np.full((8, 8), value, np.uint8))
+        bev.FeatureCache(extractor, tmp_path / "cache", root)("a", "a.png")
+        bev.FeatureCache(extractor, tmp_path / "cache", root)("a", "a.png")  # from disk
+    assert calls == [10.0, 200.0]
+
+
 def test_cli_registers_commands(tmp_path):
     from drkf_sfm.cli import build_parser, main
 

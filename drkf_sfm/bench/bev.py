@@ -696,20 +696,36 @@ def _safe(name: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
 
 
+def _file_digest(path: Path) -> str:
+    return hashlib.sha1(path.read_bytes()).hexdigest()[:12]
+
+
 class FeatureCache:
-    """Features of one method, per image: computed once, kept as .npz under ``folder``."""
+    """Features of one method, per picture: computed once, kept as .npz under ``folder``.
+
+    Files are keyed by image name and a digest of the picture's bytes, so one cache folder can
+    serve several BEV builds (the rolled build shares its real pictures with the default one)
+    and two surveys with the same file names never mix.
+    """
 
     def __init__(self, extractor: Callable[[np.ndarray], dict], folder: Path, root: Path,
                  keep: int = 32):
         self.extractor, self.folder, self.root, self.keep = extractor, folder, root, keep
         self.memory: dict[str, dict[str, np.ndarray]] = {}
+        self.digests: dict[str, str] = {}
         self.times: list[float] = []
         folder.mkdir(parents=True, exist_ok=True)
+
+    def key(self, name: str, file: str) -> str:
+        """Cache key of a picture: its name and content digest."""
+        if name not in self.digests:
+            self.digests[name] = f"{_safe(name)}-{_file_digest(self.root / file)}"
+        return self.digests[name]
 
     def __call__(self, name: str, file: str) -> dict[str, np.ndarray]:
         if name in self.memory:
             return self.memory[name]
-        path = self.folder / (_safe(name) + ".npz")
+        path = self.folder / (self.key(name, file) + ".npz")
         if path.is_file():
             with np.load(path) as f:
                 feats = {k: f[k] for k in ("keypoints", "descriptors")}
@@ -729,6 +745,43 @@ class FeatureCache:
             self.memory.pop(next(iter(self.memory)))
         self.memory[name] = feats
         return feats
+
+
+class PairCache:
+    """Per-pair records of one method, appended to ``folder/pairs.jsonl`` as they are scored.
+
+    A stopped evaluation resumes where it was, and a pair seen in another build (the real
+    pairs of a ``--synthetic-roll`` build are those of the default one) is not scored again.
+    The key covers what the record depends on: both pictures' feature keys, both cameras, the
+    depth map of the first and the evaluation settings.
+    """
+
+    def __init__(self, folder: Path, settings: Mapping[str, Any]):
+        self.path = folder / "pairs.jsonl"
+        self.settings = json.dumps(settings, sort_keys=True)
+        self.records: dict[str, dict[str, Any]] = {}
+        if self.path.is_file():
+            for line in self.path.read_text().splitlines():
+                try:
+                    entry = json.loads(line)
+                    self.records[entry["key"]] = entry["record"]
+                except (ValueError, KeyError, TypeError):
+                    continue  # a line cut short by an interruption
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def key(self, feat0: str, feat1: str, cam0: Mapping[str, Any], cam1: Mapping[str, Any],
+            depth0: str | None) -> str:
+        cams = [{k: cam[k] for k in ("K", "R", "t")} for cam in (cam0, cam1)]
+        blob = json.dumps([feat0, feat1, cams, depth0, self.settings], sort_keys=True)
+        return hashlib.sha1(blob.encode()).hexdigest()
+
+    def get(self, key: str) -> dict[str, Any] | None:
+        return self.records.get(key)
+
+    def put(self, key: str, record: Mapping[str, Any]) -> None:
+        self.records[key] = dict(record)
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"key": key, "record": record}) + "\n")
 
 
 def _finite(x: float) -> float | None:
@@ -881,13 +934,15 @@ def plot_curves(results: Mapping[str, Mapping[str, Any]], path: str | Path) -> P
 def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "outputs/bev_eval",
              max_keypoints: int = 4096, device: str = "auto", max_pairs: int | None = None,
              num_pictures: int = 4, matcher: Callable | None = None, progress: bool = True,
-             plot: bool = True) -> dict[str, Any]:
+             plot: bool = True, cache_dir: str | Path | None = None) -> dict[str, Any]:
     """Score relative pose on the pairs of ``bev`` (folder or bev.json) for each method.
 
     ``methods``: comma-separated names / a list for ``get_extractor``, or (name, callable)
     pairs. Unavailable optional methods are skipped with a one-line notice. Writes
     ``results.json`` ({METHOD: summary}; merged with earlier methods in the same folder),
     ``pairs-METHOD.json``, ``curves.png`` and ``matches/METHOD/*.jpg``; returns the results.
+    Features and per-pair records are cached under ``cache_dir`` (default ``output/cache``),
+    so an interrupted run resumes and builds that share pictures share the work.
     """
     from tqdm import tqdm
 
@@ -918,6 +973,14 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
         results = {m: e for m, e in results.items() if m not in stale}
     pictures = set(picture_pairs(pairs, num_pictures))
     sizes: dict[str, tuple[int, int]] = {}
+    cache_root = Path(cache_dir) if cache_dir is not None else output / "cache"
+    settings = {"max_keypoints": max_keypoints, "matcher": "mutual_nn",
+                "ransac": "pycolmap.estimate_essential_matrix, "
+                          f"{pose.RANSAC_MAX_ERROR_PX} px, seed {pose.RANSAC_SEED}",
+                "correct_px": CORRECT_PX, "depth_radius_px": DEPTH_RADIUS_PX}
+    # a custom matcher gives other records: keep them apart from the default's
+    record_settings = {**settings, "matcher_fn": getattr(matcher, "__qualname__", repr(matcher)),
+                       "min_matches": pose.MIN_MATCHES}
 
     def size_of(name: str) -> tuple[int, int]:
         if name not in sizes:
@@ -929,20 +992,37 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
     for name, extractor in resolved:
         # keyed by what the extractor computes: a retrained model gets a fresh cache
         fingerprint = getattr(extractor, "fingerprint", f"{name}-n{max_keypoints}")
-        cache = FeatureCache(extractor, output / "cache" / _safe(fingerprint), root)
-        records = []
+        cache = FeatureCache(extractor, cache_root / _safe(fingerprint), root)
+        scored = PairCache(cache_root / _safe(fingerprint), record_settings)
+        records, reused = [], 0
         bar = tqdm(pairs, desc=f"{name:>12s}", unit="pair", disable=not progress)
         for i, p in enumerate(bar):
             c0, c1 = images[p["image0"]], images[p["image1"]]
-            f0, f1 = cache(p["image0"], c0["file"]), cache(p["image1"], c1["file"])
-            m0 = match_pair(f0, f1, matcher)
-            depth0 = load_depth(root / c0["depth"]) if c0.get("depth") else None
-            rec, reproj = evaluate_pair(f0, f1, m0, c0, c1, size_of(p["image0"]),
-                                        size_of(p["image1"]), depth0)
+            depth_file = root / c0["depth"] if c0.get("depth") else None
+            key = scored.key(cache.key(p["image0"], c0["file"]), cache.key(p["image1"], c1["file"]),
+                             c0, c1, _file_digest(depth_file) if depth_file else None)
+            rec = scored.get(key)
+            picture = plot and i in pictures
+            if rec is None or picture:
+                f0, f1 = cache(p["image0"], c0["file"]), cache(p["image1"], c1["file"])
+                m0 = match_pair(f0, f1, matcher)
+                depth0 = load_depth(depth_file) if depth_file else None
+            if rec is None:
+                rec, reproj = evaluate_pair(f0, f1, m0, c0, c1, size_of(p["image0"]),
+                                            size_of(p["image1"]), depth0)
+                scored.put(key, rec)
+            else:
+                reused += 1
+                if picture:
+                    valid = np.flatnonzero(m0 >= 0)
+                    reproj = (reprojection_errors(f0["keypoints"][valid].astype(np.float64),
+                                                  f1["keypoints"][m0[valid]].astype(np.float64),
+                                                  depth0, c0, c1)
+                              if depth0 is not None else np.full(len(valid), np.nan))
             rec = {"image0": p["image0"], "image1": p["image1"], "rotation_deg": p["rotation_deg"],
                    "distance_m": p["distance_m"], "synthetic": p["synthetic"], **rec}
             records.append(rec)
-            if plot and i in pictures:
+            if picture:
                 from ..features.images import read_image
                 valid = np.flatnonzero(m0 >= 0)
                 err = (f"{rec['err_rot']:.2f} deg" if rec["err_rot"] is not None else "failed")
@@ -957,11 +1037,8 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
         entry.update({
             "time_per_image_s": round(float(np.mean(cache.times)), 4) if cache.times else None,
             "bev": str(root / BEV_JSON), "bev_sha1": bev_digest, "features": fingerprint,
-            "settings": {"max_keypoints": max_keypoints, "matcher": "mutual_nn",
-                         "ransac": "pycolmap.estimate_essential_matrix, "
-                                   f"{pose.RANSAC_MAX_ERROR_PX} px, seed {pose.RANSAC_SEED}",
-                         "correct_px": CORRECT_PX, "depth_radius_px": DEPTH_RADIUS_PX,
-                         "max_pairs": max_pairs},
+            "settings": {**settings, "max_pairs": max_pairs},
+            "pairs_reused_from_cache": reused,
         })
         results[name] = entry
         (output / f"pairs-{_safe(name)}.json").write_text(json.dumps(records, indent=0))

@@ -51,6 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-keypoints", type=int, default=4096, help="keypoint budget of every method")
     p.add_argument("--max-pairs", type=int, default=None, help="only the first N pairs (quick runs)")
     p.add_argument("--pictures", type=int, default=4, help="match pictures per method")
+    p.add_argument("--cache-dir", default=None,
+                   help="features and per-pair results (default OUTPUT/cache); share one "
+                        "between builds of the same survey to score each pair once")
     p.add_argument("--device", default="auto", help="device for learned extractors")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_eval)
@@ -78,7 +81,7 @@ def _eval(args: argparse.Namespace) -> int:
 
     results = evaluate(args.bev, args.features, args.output, max_keypoints=args.max_keypoints,
                        device=args.device, max_pairs=args.max_pairs, num_pictures=args.pictures,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, cache_dir=args.cache_dir)
     print(markdown_table(results))
     print(f"wrote {args.output}/results.json and {args.output}/curves.png")
     return 0

@@ -150,10 +150,10 @@ class OpenCVExtractor(Extractor):
             self.detector = cv2.ORB_create(nfeatures=self.max_keypoints)
             self.descriptor_dim = 256
         elif name == "akaze":
-            if not hasattr(cv2, "AKAZE_create"):  # OpenCV 5 moved AKAZE to opencv-contrib
+            if not hasattr(cv2, "AKAZE_create"):  # OpenCV 5 moved AKAZE out of the main package
                 raise ExtractorUnavailable(
                     f"extractor 'akaze' is not in this OpenCV build ({cv2.__version__}); "
-                    "install opencv-contrib-python-headless")
+                    "OpenCV 4.x (opencv-python-headless<5) has it")
             self.detector = cv2.AKAZE_create()
             self.descriptor_dim = 61 * 8
         else:
