@@ -8,7 +8,9 @@ rotations the flight produced; a lawn-mower survey fills the bins near 0 and 180
 ``roll`` (OUTPUT/bev-roll, every bin topped up with synthetically rolled pictures). Each split is
 evaluated with every available method (missing weights / optional peers are listed, not fatal)
 into OUTPUT/results-SPLIT. Prints, and writes to OUTPUT/table.md, the pairs per bin and a
-markdown table of maa_rot / maa_trans / maa_both per method. Reruns reuse every finished stage.
+markdown table of maa_rot / maa_trans / maa_both per method. Reruns reuse every finished stage;
+features and per-pair scores live in OUTPUT/cache, shared by both splits (the real pairs of
+``roll`` are those of ``real``, scored once).
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
             m = data["meta"]
             results = evaluate(out / folder, methods, out / f"results-{split}",
                                max_keypoints=args.max_keypoints, device=args.device,
-                               max_pairs=args.max_pairs)
+                               max_pairs=args.max_pairs, cache_dir=out / "cache")
             n = args.max_pairs and min(args.max_pairs, m["num_pairs"]) or m["num_pairs"]
             head = (f"## {split}: {args.images}, {m['num_registered_images']} images, "
                     f"{n} pairs evaluated ({m['num_synthetic_pairs']} synthetic in the set), "
