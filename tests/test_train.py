@@ -126,3 +126,38 @@ def test_init_from_trained_weights_starts_as_that_network(tmp_path):
             a, b = tr.model.eval().dense(x), base.dense(x)
         torch.testing.assert_close(a["descriptors"], b["descriptors"], atol=1e-6, rtol=0)
         torch.testing.assert_close(a["scores"], b["scores"], atol=1e-6, rtol=0)
+
+
+def _blob_scores(centres, h=64, w=64, sigma=1.0):
+    ys, xs = torch.meshgrid(torch.arange(h).float(), torch.arange(w).float(), indexing="ij")
+    s = torch.zeros(h, w)
+    for cx, cy in centres:
+        s = torch.maximum(s, torch.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * sigma ** 2)))
+    return s[None, None]
+
+
+def test_localization_loss_measures_subpixel_disagreement():
+    from drkf_sfm.train.losses import localization_loss
+    rng = np.random.default_rng(0)
+    centres = rng.uniform(10, 44, (12, 2))
+    H = torch.tensor([[[1.0, 0, 5], [0, 1, 3], [0, 0, 1]]])  # integer shift
+    mask = torch.ones(1, 1, 64, 64)
+    s0 = _blob_scores(centres)
+    agree = localization_loss({"scores": s0}, {"scores": _blob_scores(centres + [5, 3])}, H, mask, mask)
+    assert agree.item() < 1e-4
+    shifted = _blob_scores(centres + [5.6, 3.0]).requires_grad_(True)
+    off = localization_loss({"scores": s0}, {"scores": shifted}, H, mask, mask)
+    assert 0.2 < off.item() < 1.0  # soft-argmax under-reads a 0.6 px shift, but sees it
+    off.backward()
+    assert shifted.grad.abs().sum() > 0
+    # a peak that is not re-detected (nothing within LOC_MAX_PX) pulls on nothing
+    grid = np.array([[x, y] for x in range(12, 50, 12) for y in range(12, 50, 12)], float)
+    far = localization_loss({"scores": _blob_scores(grid)}, {"scores": _blob_scores(grid + [11, 3])},
+                            H, mask, mask)
+    assert far.item() == 0.0
+
+
+def test_localization_term_in_training(tmp_path):
+    tr = make_trainer(tmp_path, w_loc=1.0)
+    terms = tr.step()
+    assert "loc" in terms and np.isfinite(terms["loc"])

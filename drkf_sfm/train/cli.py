@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu", help="cpu, cuda or auto")
     for name in ("iterations", "batch_size", "crop", "threads", "seed", "checkpoint_every"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name))
-    for name in ("lr", "lambda1", "lambda2", "w_rep", "w_peak"):
+    for name in ("lr", "lambda1", "lambda2", "w_rep", "w_peak", "w_loc"):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(d, name))
     p.add_argument("--fusion", choices=["sum", "learned"], default=d.fusion)
     p.add_argument("--fusion-init", choices=["asym", "equal"], default=d.fusion_init)

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from ..models import MOFA, RKFConv2d, build_model, load_model, save_model
 from .data import HomographyPairs, batch, default_train_dirs, load_images
-from .losses import descriptor_loss, detector_bce, detector_losses, distillation_loss
+from .losses import descriptor_loss, detector_bce, detector_losses, distillation_loss, localization_loss
 
 STAGES = {
     # stage: (variant, distilled)
@@ -52,6 +52,7 @@ class TrainConfig:
     w_det: float = 1.0
     w_rep: float = 1.0
     w_peak: float = 0.5
+    w_loc: float = 0.0  # keypoint reprojection (sub-pixel localisation) term; 0 = off
     teacher: str = ""  # weights of the trained base model (distilled stages)
     init: str = ""  # optional weights to start from
     checkpoint_every: int = 250
@@ -133,6 +134,8 @@ class Trainer:
             terms["peak"] = self.cfg.w_peak * peak
         else:
             raise ValueError(f"unknown detector loss {self.cfg.detector!r}")
+        if self.cfg.w_loc > 0:
+            terms["loc"] = self.cfg.w_loc * localization_loss(out0, out1, H, m0, m1)
         if self.teacher is not None:
             with torch.no_grad():
                 t = self.teacher.dense(torch.cat([img0, img1]))

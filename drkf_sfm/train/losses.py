@@ -14,6 +14,13 @@ repeatability (cosine similarity of the two warped score maps over local windows
 terms. In our CPU budget r2d2 alone gave poorly repeatable keypoints (README, "Training"); the
 repeatability term is kept next to the corner term so the two views agree.
 
+``localization`` (optional, ``w_loc``): a keypoint reprojection loss in the spirit of ALIKED's.
+The strongest NMS peaks of each view are refined exactly as at inference (soft-argmax of the 3x3
+score window), warped by the ground-truth homography, and compared with the refined peak found
+near that spot in the other view; the pixel distance (only where it is under
+``LOC_MAX_PX``, i.e. the point was re-detected) trains sub-pixel agreement between the views,
+which the corner targets (pixel-level) and the windowed repeatability term cannot.
+
 L_dis (paper, "Knowledge Distillation"): mean L2 distance between student and teacher descriptor
 maps plus lambda1 times the local cross-entropy between the softmaxes over the 8x8 sub-pixels of
 each cell (inverse pixel shuffle of the score logits). We subtract the teacher's entropy (a
@@ -25,7 +32,10 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ..models.keypoints import refine_subpixel, simple_nms
+
 CELL = 8
+LOC_MAX_PX = 2.0  # farther than this the peak in the other view is another point: no pull
 
 
 def warp_points(H: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
@@ -134,6 +144,66 @@ def detector_losses(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor
     for s in (s0, s1):
         peak = peak + 1 - (F.max_pool2d(s, window + 1, 1, window // 2) - F.avg_pool2d(s, window + 1, 1, window // 2)).mean()
     return rep, peak / 2
+
+
+def _peak_near(scores: torch.Tensor, xy: torch.Tensor, radius: int = 2) -> torch.Tensor:
+    """Integer position (N, 2) of the highest score within ``radius`` of each point of a (H, W) map."""
+    h, w = scores.shape
+    offsets = torch.arange(-radius, radius + 1, device=xy.device)
+    dy, dx = torch.meshgrid(offsets, offsets, indexing="ij")
+    cx, cy = xy[:, 0:1].round().long(), xy[:, 1:2].round().long()
+    xs = (cx + dx.reshape(1, -1)).clamp(0, w - 1)
+    ys = (cy + dy.reshape(1, -1)).clamp(0, h - 1)
+    best = scores[ys, xs].argmax(1, keepdim=True)
+    return torch.cat([xs.gather(1, best), ys.gather(1, best)], 1).to(xy.dtype)
+
+
+def localization_loss(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor,
+                      mask1: torch.Tensor, num_keypoints: int = 256, border: int = 4) -> torch.Tensor:
+    """Mean distance (px) between warped refined keypoints and the refined peaks they land on.
+
+    Both directions (0 -> 1 with H, 1 -> 0 with its inverse); see the module docstring.
+    """
+    Hinv = torch.linalg.inv(H)
+    losses = []
+    for src, dst, Hs, mdst in ((out0, out1, H, mask1), (out1, out0, Hinv, mask0)):
+        s_src, s_dst = src["scores"][:, 0], dst["scores"][:, 0]
+        b, h, w = s_src.shape
+        nms = simple_nms(s_src.detach()[:, None], 2)[:, 0]
+        nms[:, :border], nms[:, h - border:], nms[:, :, :border], nms[:, :, w - border:] = 0, 0, 0, 0
+        is_peak = simple_nms(s_dst.detach()[:, None], 2)[:, 0] > 0
+        for i in range(b):
+            vals, idx = nms[i].reshape(-1).topk(min(num_keypoints, h * w))
+            idx = idx[vals > 0]
+            if len(idx) == 0:
+                continue
+            xy = torch.stack([idx % w, idx // w], 1).to(s_src.dtype)
+            p = refine_subpixel(s_src[i], xy)
+            q = warp_points(Hs[i:i + 1], p[None])[0]
+            inside = ((q[:, 0] > border) & (q[:, 0] < w - 1 - border)
+                      & (q[:, 1] > border) & (q[:, 1] < h - 1 - border))
+            if inside.sum() == 0:
+                continue
+            q = q[inside]
+            qi = q.detach().round().long()
+            keep = mdst[i, 0][qi[:, 1], qi[:, 0]] > 0.5
+            q = q[keep]
+            if len(q) == 0:
+                continue
+            peak = _peak_near(s_dst[i].detach(), q.detach())
+            # the window's maximum must be a peak of its own, not the flank of a farther one
+            on_peak = is_peak[i][peak[:, 1].long(), peak[:, 0].long()]
+            q, peak = q[on_peak], peak[on_peak]
+            if len(q) == 0:
+                continue
+            r = refine_subpixel(s_dst[i], peak)
+            dist = (q - r).norm(dim=1)
+            repeated = dist.detach() < LOC_MAX_PX
+            if repeated.any():
+                losses.append(dist[repeated].mean())
+    if not losses:
+        return out0["scores"].sum() * 0
+    return torch.stack(losses).mean()
 
 
 def detector_bce(out: dict, target: torch.Tensor, mask: torch.Tensor, pos_weight: float = 20.0) -> torch.Tensor:
