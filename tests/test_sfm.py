@@ -144,7 +144,7 @@ def _gps_of(enu: np.ndarray, origin) -> dict:
     return {f"im{i}.jpg": tuple(p) for i, p in enumerate(georef.enu_to_lla(enu, origin), 1)}
 
 
-@pytest.mark.parametrize("vertical", ["auto", "gps"])
+@pytest.mark.parametrize("vertical", ["auto", "gps", "level"])
 def test_georegister_recovers_a_known_similarity_and_reports_origin(vertical):
     rng = np.random.default_rng(0)
     origin = (30.1713, -98.0896, 398.0)
@@ -158,7 +158,8 @@ def test_georegister_recovers_a_known_similarity_and_reports_origin(vertical):
     d = geo.to_dict()
     assert d["origin"] == {"lat": origin[0], "lon": origin[1], "alt": origin[2]}
     assert "ENU" in d["crs"] and "WGS84" in d["crs"]
-    assert ("levelled" in d["vertical"]) == (vertical == "auto")
+    # exact GPS altitude: auto keeps the 3D fit (the altitude is consistent); level levels
+    assert ("levelled" in d["vertical"]) == (vertical == "level")
     assert float(geo.sim.scale) == pytest.approx(4.0, rel=0.01)
     h = {n: r[0] for n, r in geo.residuals.items()}
     assert h.pop("im3.jpg") == pytest.approx(40.0, abs=1.5)   # the outlier did not pull the fit
@@ -187,6 +188,24 @@ def test_drifting_gps_altitude_does_not_roll_a_nadir_model():
     assert geo.stats()["vertical_m"]["median"] == pytest.approx(7.5, abs=0.1)
     z = [im.projection_center()[2] for im in rec.images.values()]
     assert max(z) - min(z) < 0.1
+
+
+def test_consistent_altitude_keeps_a_slightly_tilted_survey():
+    # a fixed wing flying 3 degrees nose-up over flat ground, exact GPS: the mean view is not
+    # straight down, and the GPS altitude (consistent with the model) must set the tilt
+    origin = (41.03, -83.30, 280.0)
+    enu = _two_strips()
+    tilt = pycolmap.Rotation3d(np.array([np.radians(3.0), 0.0, 0.0])).matrix()
+    rec = _synthetic_model(enu)
+    for im in list(rec.images.values()):
+        c = im.projection_center()
+        R = tilt @ im.cam_from_world().rotation.matrix()
+        rec.images[im.image_id].frame.rig_from_world = pycolmap.Rigid3d(np.hstack([R, (-R @ c)[:, None]]))
+    rec.transform(_unknown_similarity())
+    geo = georef.georegister(rec, _gps_of(enu, origin), origin=origin, vertical="auto")
+    assert "3D similarity" in geo.vertical
+    assert geo.nadir_tilt_deg == pytest.approx(3.0, abs=0.1)
+    assert max(v for _, v in geo.residuals.values()) < 0.05
 
 
 def test_georegister_refuses_a_straight_track():

@@ -158,6 +158,15 @@ def residuals(rec: pycolmap.Reconstruction, gps_enu: Mapping[str, np.ndarray]
 MAX_NADIR_SPREAD_DEG = 35.0
 NADIR_MIN_FRACTION = 0.9
 VERTICAL_MODES = ("auto", "level", "gps")
+# ``auto`` keeps the plain 3D fit of a nadir survey when the GPS altitude agrees with the model
+# (median |height residual| of the inliers at most GPS_ALTITUDE_CONSISTENT_M) and the fit tilts
+# the mean view at most MAX_FIT_TILT_DEG from straight down: such an altitude sets the tilt
+# better than "the mean view points straight down" (fixed wings fly nose-up, gimbals sit a
+# degree or two off nadir). On seneca (fixed wing) the 3D fit left 0.7 m at a 2.2 degree tilt.
+# A drifting altitude either leaves large residuals or, when a tilt absorbs it (two strips at
+# different GPS heights), tilts the model far more than that (caliterra's strips: ~30 degrees).
+GPS_ALTITUDE_CONSISTENT_M = 2.0
+MAX_FIT_TILT_DEG = 5.0
 
 
 def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -198,9 +207,10 @@ def _similarity_2d(src: np.ndarray, tgt: np.ndarray) -> tuple[complex, complex]:
     return complex(a), complex(mt - a * ms)
 
 
-def _level_sim3(sim: pycolmap.Sim3d, centres: np.ndarray, views: np.ndarray,
+def _level_sim3(sim: pycolmap.Sim3d, centres: np.ndarray, down_model: np.ndarray,
                 target: np.ndarray, inliers: np.ndarray) -> pycolmap.Sim3d | None:
-    """Refine a 3D GPS fit ``sim`` so that the cameras' mean viewing direction points down.
+    """Refine a 3D GPS fit ``sim`` so that ``down_model`` (the cameras' mean viewing direction
+    in the model frame, from ``nadir_down``) points down.
 
     Rotates the model about the inliers' centroid until the mean viewing direction is -z, then
     refits the horizontal part (closed-form 2D similarity on the RANSAC inliers) and takes the
@@ -208,8 +218,7 @@ def _level_sim3(sim: pycolmap.Sim3d, centres: np.ndarray, views: np.ndarray,
     altitude cannot roll the model about the flight line.
     """
     moved = np.array([sim * c for c in centres])
-    R_sim = sim.rotation.matrix()
-    down = (views @ R_sim.T).mean(axis=0)
+    down = sim.rotation.matrix() @ down_model
     down /= np.linalg.norm(down)
     R = _rotation_between(-down, np.array([0.0, 0.0, 1.0]))
     c0 = moved[inliers].mean(axis=0)
@@ -235,7 +244,8 @@ def georegister(rec: pycolmap.Reconstruction, gps: Mapping[str, LLA | None],
     ``vertical``: ``gps`` fits all three GPS axes; ``level`` takes the cameras' mean viewing
     direction as down and uses the GPS altitude only for the height offset (consumer GPS/baro
     altitude drifts by tens of metres and would otherwise roll the model about the flight
-    line); ``auto`` levels nadir surveys (90 % of the cameras within 35 deg of one direction).
+    line); ``auto`` levels nadir surveys (90 % of the cameras within 35 deg of one direction)
+    unless the 3D fit shows a consistent GPS altitude (``GPS_ALTITUDE_CONSISTENT_M``).
     Refuses, with a warning and ``registered=False``, when the registered cameras' GPS
     positions are too few or collinear.
     """
@@ -269,16 +279,24 @@ def georegister(rec: pycolmap.Reconstruction, gps: Mapping[str, LLA | None],
                            "altitude instead of levelling.")
         if down is not None:
             centres = np.array([rec.find_image_with_name(n).projection_center() for n in names])
-            views = np.array([rec.find_image_with_name(n).viewing_direction() for n in names])
-            inliers = np.linalg.norm(np.array([sim * c for c in centres]) - target,
-                                     axis=1) <= max_error
+            fitted = np.array([sim * c for c in centres]) - target
+            inliers = np.linalg.norm(fitted, axis=1) <= max_error
             if inliers.sum() < 3:
                 inliers[:] = True
-            levelled = _level_sim3(sim, centres, views, target, inliers)
-            if levelled is not None:
-                sim = levelled
-                result.vertical = ("levelled: mean viewing direction = down, "
-                                   "GPS altitude sets the height offset only")
+            dz = float(np.median(np.abs(fitted[inliers, 2])))
+            view = sim.rotation.matrix() @ down
+            tilt = float(np.degrees(np.arccos(np.clip(-view[2] / np.linalg.norm(view), -1, 1))))
+            if (vertical == "auto" and dz <= GPS_ALTITUDE_CONSISTENT_M
+                    and tilt <= MAX_FIT_TILT_DEG):
+                result.vertical = (f"GPS altitude fitted (3D similarity): it agrees with the "
+                                   f"model within {dz:.1f} m (median) at a {tilt:.1f} degree "
+                                   f"tilt from nadir, so it sets the tilt")
+            else:
+                levelled = _level_sim3(sim, centres, down, target, inliers)
+                if levelled is not None:
+                    sim = levelled
+                    result.vertical = ("levelled: mean viewing direction = down, "
+                                       "GPS altitude sets the height offset only")
     rec.transform(sim)
     result.sim, result.registered = sim, True
     result.residuals = residuals(rec, gps_enu)
