@@ -16,6 +16,10 @@ at once).
 ``--ship`` copies the deployed ``base`` and ``drkf`` weights into drkf_sfm/models/weights/ and
 writes the model card with the held-out validation metric of each run.
 
+Students (drkf, dbase, base-ft) add the keypoint reprojection term (``w_loc``) to L_ori; it
+sharpened held-out keypoint MMA@1 px from 0.18 to 0.27 (README, "Training"). A stage whose
+checkpoint was made with other settings is trained again, not resumed.
+
 Recipes: ``cpu`` sizes the run for a 2-core machine (base + drkf about 30 min at 2 threads,
 about 70 min of training in all with ``--ablation``);
 ``gpu`` trains 10x (base) to 17x (students) longer on bigger batches and crops (use
@@ -44,15 +48,17 @@ from drkf_sfm.train.validate import keypoint_mma
 RECIPES = {
     # base from scratch; students start from base (see README, "Training"); ablation runs are short
     "cpu": dict(base_iterations=2000, student_iterations=600, ablation_iterations=300,
-                batch_size=8, crop=160, threads=2, fine_detector=True),
+                batch_size=8, crop=160, threads=2, fine_detector=True, w_loc=1.0),
     "gpu": dict(base_iterations=20000, student_iterations=10000, ablation_iterations=5000,
-                batch_size=16, crop=256, threads=8, fine_detector=True),
+                batch_size=16, crop=256, threads=8, fine_detector=True, w_loc=1.0),
 }
 
 
 def stage_plan(recipe: dict, teacher: str) -> dict[str, tuple[str, dict]]:
     """Run name -> (stage, options). ``teacher`` is the trained base weights."""
-    stu = {"iterations": recipe["student_iterations"], "init": teacher}
+    # students add the keypoint reprojection term to L_ori (README, "Training"); base, the
+    # teacher, and the from-scratch fusion ablation are trained without it
+    stu = {"iterations": recipe["student_iterations"], "init": teacher, "w_loc": recipe["w_loc"]}
     abl = {"iterations": recipe["ablation_iterations"]}
     return {
         "base": ("base", {"iterations": recipe["base_iterations"]}),
@@ -77,9 +83,23 @@ def run_stage(name: str, stage: str, root: Path, common: dict, images, **over) -
     cfg = TrainConfig(stage=stage, output=str(root / name), **{**common, **over})
     done = root / name / "model.pt"
     ckpt = root / name / "checkpoint.pt"
-    if done.exists() and ckpt.exists() and torch.load(ckpt, weights_only=False)["step"] >= cfg.iterations:
-        print(f"[{name}] already trained: {done}")
-        return done
+    if ckpt.exists():
+        state = torch.load(ckpt, weights_only=False)
+        # a run made with other settings is not resumed (nor reused): it is set aside (never
+        # deleted) and trained again; where and how fast it ran does not define the model, and
+        # a setting the checkpoint predates counts as its default
+        run_only = ("output", "threads", "device", "checkpoint_every")
+        then = {**asdict(TrainConfig()), **state["config"]}
+        now = asdict(cfg)
+        changed = sorted(k for k in now if k not in run_only and then.get(k) != now[k])
+        if changed:
+            aside = root / f"{name}.replaced-{time.strftime('%Y%m%d-%H%M%S')}"
+            (root / name).rename(aside)
+            print(f"[{name}] settings changed ({', '.join(changed)}): the old run is in {aside}; "
+                  "training it again")
+        elif done.exists() and state["step"] >= cfg.iterations:
+            print(f"[{name}] already trained: {done}")
+            return done
     t = time.time()
     path = train(cfg, images=images)
     print(f"[{name}] trained in {time.time() - t:.0f} s -> {path}")
@@ -124,10 +144,13 @@ def main() -> None:
     models = {k: load_model(str(v)) for k, v in runs.items()}
     models["mofa(base)"] = MOFA(models["base"], 4)
     for k, m in models.items():
-        metrics[k] = {f"kp_mma3_{s}": round(keypoint_mma(m, val_images, rotated=s == "rotated"), 3)
-                      for s in ("upright", "rotated")}
-        print(f"{k:12s} held-out keypoint MMA@3px: upright {metrics[k]['kp_mma3_upright']:.3f} "
-              f"rotated {metrics[k]['kp_mma3_rotated']:.3f}")
+        metrics[k] = {}
+        for s in ("upright", "rotated"):
+            at1, at3 = keypoint_mma(m, val_images, rotated=s == "rotated", threshold=(1.0, 3.0))
+            metrics[k].update({f"kp_mma1_{s}": round(at1, 3), f"kp_mma3_{s}": round(at3, 3)})
+        v = metrics[k]
+        print(f"{k:12s} held-out keypoint MMA@1/3px: upright {v['kp_mma1_upright']:.3f}/"
+              f"{v['kp_mma3_upright']:.3f} rotated {v['kp_mma1_rotated']:.3f}/{v['kp_mma3_rotated']:.3f}")
     (args.output / "validation.json").write_text(json.dumps(metrics, indent=2))
 
     if args.ship:
@@ -145,7 +168,9 @@ def main() -> None:
             meta["config"]["teacher"] = meta["config"]["teacher"] and "base (MOFA, N=4)"
             meta["config"]["init"] = meta["config"]["init"] and "base"
             log = Path(runs[name]).parent / "log.csv"
-            meta["train_seconds_total"] = float(log.read_text().strip().splitlines()[-1].split(",")[1])
+            lines = log.read_text().strip().splitlines() if log.is_file() else []
+            meta["train_seconds_total"] = (float(lines[-1].split(",")[1]) if len(lines) > 1
+                                           else meta.get("train_seconds_this_run"))
             card["models"][name] = meta
         (WEIGHTS_DIR / "MODEL_CARD.json").write_text(json.dumps(card, indent=2, default=str))
         print(f"shipped {sorted(card['models'])} to {WEIGHTS_DIR}")

@@ -316,6 +316,32 @@ def test_evaluate_with_callables(tmp_path):
     assert "rotated MMA@1/3/5/10" in markdown_table(saved)
 
 
+def test_features_cached_on_disk_by_fingerprint(tmp_path):
+    """A second run (other output, same cache) extracts nothing and gives the same results."""
+    src = _aerial_sources(tmp_path, n=1, textured=True)
+    calls = []
+
+    class Counting:
+        fingerprint = "sift-test"
+
+        def __call__(self, img):
+            calls.append(img.shape)
+            return _sift(img)
+
+    kw = dict(work_size=240, matcher=_matcher(), progress=False, plot=False,
+              cache_dir=tmp_path / "cache")
+    first = evaluate(f"aerial:{src}", "both", [("sift", Counting())], tmp_path / "a", **kw)
+    n = len(calls)
+    assert n == 11  # one reference shared by both splits, 5 + 5 targets
+    again = evaluate(f"aerial:{src}", "both", [("sift", Counting())], tmp_path / "b", **kw)
+    assert len(calls) == n
+    for split in hg.SPLITS:
+        a, b = (r["splits"][split]["methods"]["sift"] for r in (first, again))
+        assert a["mma"] == b["mma"] and a["mean_matches"] == b["mean_matches"]
+        assert b["time_per_image_s"] == pytest.approx(a["time_per_image_s"], rel=0.5)
+    assert len(list((tmp_path / "cache" / "features" / "sift-test").glob("*.npz"))) == 11
+
+
 def test_cli_end_to_end(tmp_path, monkeypatch):
     extractors = pytest.importorskip("drkf_sfm.features.extractors")
     pytest.importorskip("drkf_sfm.matching.match")

@@ -161,3 +161,15 @@ def test_localization_term_in_training(tmp_path):
     tr = make_trainer(tmp_path, w_loc=1.0)
     terms = tr.step()
     assert "loc" in terms and np.isfinite(terms["loc"])
+
+
+def test_validation_metric_takes_several_thresholds():
+    from drkf_sfm.train.validate import keypoint_mma
+    torch.manual_seed(0)
+    model = build_model("base").eval()
+    imgs = tiny_images(2, size=260)
+    kw = dict(n_pairs=2, crop=128, max_keypoints=64)
+    both = keypoint_mma(model, imgs, threshold=(1.0, 8.0), **kw)
+    assert both == (keypoint_mma(model, imgs, threshold=1.0, **kw),
+                    keypoint_mma(model, imgs, threshold=8.0, **kw))
+    assert 0.0 <= both[0] <= both[1] <= 1.0

@@ -8,6 +8,7 @@ matcher (``drkf_sfm.matching.match.mutual_nn``), so differences come from the fe
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import platform
@@ -135,7 +136,11 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
             maps a gray uint8 (H, W) image to numpy ``keypoints`` (N, 2) and ``descriptors`` (N, D).
         max_images: aerial source images / HPatches sequences to use (first N, sorted); None = all.
         work_size: long side (px) of the aerial reference images; HPatches stays native.
-        cache_dir: where generated aerial views live; default ``<output>/cache``.
+        cache_dir: where generated aerial views live; default ``<output>/cache``. Features
+            of methods with a ``fingerprint`` (every named extractor) are kept there too, under
+            ``features/FINGERPRINT/``, keyed by the image's content: a rerun, or a run that adds
+            methods, extracts only what it has not seen (times per image are those measured
+            when the features were computed).
     Returns:
         The dict written to ``results.json``.
     """
@@ -182,14 +187,31 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
     for name, extractor in resolved:
         cache: dict[str, dict] = {}
         times: list[float] = []
+        fingerprint = getattr(extractor, "fingerprint", None)
+        disk = cache_dir / "features" / re.sub(r"[^A-Za-z0-9_.-]+", "_", fingerprint) \
+            if fingerprint else None
 
         def features(key: str, load: Callable[[], np.ndarray]) -> dict:
             if key in cache:
                 return cache[key]
             img = load()
-            t0 = time.perf_counter()
-            f = _as_features(extractor(img))
-            times.append(time.perf_counter() - t0)
+            path = None
+            if disk is not None:
+                digest = hashlib.sha1(np.ascontiguousarray(img).tobytes()).hexdigest()[:16]
+                path = disk / f"{digest}-{img.shape[1]}x{img.shape[0]}.npz"
+            if path is not None and path.is_file():
+                with np.load(path) as z:
+                    f = {"keypoints": z["keypoints"], "descriptors": z["descriptors"]}
+                    times.append(float(z["seconds"]))
+            else:
+                t0 = time.perf_counter()
+                f = _as_features(extractor(img))
+                times.append(time.perf_counter() - t0)
+                if path is not None:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = path.with_name(path.name + ".tmp.npz")
+                    np.savez(tmp, seconds=times[-1], **f)
+                    tmp.replace(path)
             if uses[key] > 1:
                 cache[key] = f
             return f

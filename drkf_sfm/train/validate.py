@@ -15,9 +15,13 @@ from .losses import warp_points
 
 @torch.no_grad()
 def keypoint_mma(model, images: list[np.ndarray], n_pairs: int = 32, crop: int = 320,
-                 rotated: bool = True, seed: int = 1234, threshold: float = 3.0,
-                 max_keypoints: int = 512) -> float:
-    """MMA at ``threshold`` px of mutual-NN matches between extracted keypoints (the real use)."""
+                 rotated: bool = True, seed: int = 1234, threshold: float | tuple = 3.0,
+                 max_keypoints: int = 512) -> float | tuple[float, ...]:
+    """MMA at ``threshold`` px of mutual-NN matches between extracted keypoints (the real use).
+
+    A tuple of thresholds gives a tuple of MMAs from the same matches.
+    """
+    thresholds = threshold if isinstance(threshold, tuple) else (threshold,)
 
     data = HomographyPairs(images, crop=crop, seed=seed, max_rotation=360.0 if rotated else 10.0)
     scores = []
@@ -26,15 +30,16 @@ def keypoint_mma(model, images: list[np.ndarray], n_pairs: int = 32, crop: int =
         k0 = model.extract(img0 * m0, max_keypoints=max_keypoints)
         k1 = model.extract(img1 * m1, max_keypoints=max_keypoints)
         if len(k0["keypoints"]) == 0 or len(k1["keypoints"]) == 0:
-            scores.append(0.0)
+            scores.append([0.0] * len(thresholds))
             continue
         sim = k0["descriptors"] @ k1["descriptors"].t()
         nn01, nn10 = sim.argmax(1), sim.argmax(0)
         mutual = nn10[nn01] == torch.arange(len(nn01))
         if mutual.sum() == 0:
-            scores.append(0.0)
+            scores.append([0.0] * len(thresholds))
             continue
         proj = warp_points(H, k0["keypoints"][None])[0]
         err = (proj[mutual] - k1["keypoints"][nn01[mutual]]).norm(dim=1)
-        scores.append(float((err < threshold).float().mean()))
-    return float(np.mean(scores))
+        scores.append([float((err < t).float().mean()) for t in thresholds])
+    means = tuple(float(v) for v in np.mean(scores, axis=0))
+    return means if isinstance(threshold, tuple) else means[0]
