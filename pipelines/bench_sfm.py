@@ -200,7 +200,12 @@ def run_ours(image_dir: Path, folder: Path, features: str, use_priors: bool,
     ``share_from``: a finished run of ours on the same photos and features whose features,
     pairs and matches are copied in first, so that only import and mapping run again.
     """
-    settings = {"pipeline": "ours", "features": features, "use_priors": use_priors,
+    from drkf_sfm.features.extractors import get_extractor
+
+    # the fingerprint (weights digest) so that retrained weights are not "finished earlier"
+    settings = {"pipeline": "ours", "features": features,
+                "feature_fingerprint": get_extractor(features, max_keypoints, "cpu").fingerprint,
+                "use_priors": use_priors,
                 "pairs": "gps", "num_neighbors": num_neighbors,
                 "max_keypoints": max_keypoints, "resize_max": resize_max}
     done = None if overwrite else _finished(folder, settings)

@@ -113,6 +113,20 @@ def test_rerun_with_other_feature_settings_is_refused(run):
                          max_keypoints=MAX_KEYPOINTS // 2)
 
 
+def test_rerun_with_other_weights_is_refused(run, tmp_path):
+    """Same conf name, other weights (an upgraded package): the old features must not be mixed
+    with new ones."""
+    import json
+    state = json.loads((run["out"] / "state.json").read_text())
+    assert state["settings"]["feature_fingerprint"].startswith("drkf-n2048-")
+    copy = tmp_path / "out"
+    shutil.copytree(run["out"], copy)
+    state["settings"]["feature_fingerprint"] = "drkf-n2048-x1-0123456789"
+    (copy / "state.json").write_text(json.dumps(state))
+    with pytest.raises(UserError, match="feature_fingerprint"):
+        reconstruct.main(run["images"], copy, features=FEATURES, max_keypoints=MAX_KEYPOINTS)
+
+
 def test_map_command_rebuilds_model_from_database(run, tmp_path):
     out = tmp_path / "mapped"
     code = cli.main(["map", str(run["images"]), "--database", str(run["out"] / "database.db"),

@@ -39,7 +39,9 @@ MAX_EXHAUSTIVE = 60
 GEOREF_MAX_ERROR = 15.0
 
 # Settings that change what is in features.h5: a different value cannot resume that file.
-_FEATURE_SETTINGS = ("features", "max_keypoints", "resize_max")
+# a change in any of these makes features.h5 stale; the fingerprint covers new weights (an
+# upgrade of the package) and library versions, which the conf name alone does not
+_FEATURE_SETTINGS = ("features", "feature_fingerprint", "max_keypoints", "resize_max")
 
 
 @contextlib.contextmanager
@@ -238,14 +240,16 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
          gps_std: tuple[float, float], georef_vertical: str
          ) -> pycolmap.Reconstruction | None:
     from ..features import extract
+    from ..features.extractors import get_extractor
     from ..matching import match as matcher
     from ..matching import pairs as pairs_mod
 
     feature_path, pairs_path = out / "features.h5", out / "pairs.txt"
     match_path, db_path = out / "matches.h5", out / "database.db"
     state = _State(out / "state.json")
-    settings = {"features": features, "max_keypoints": max_keypoints,
-                "resize_max": resize_max, "pairs": pairs, "num_neighbors": num_neighbors,
+    settings = {"features": features,
+                "feature_fingerprint": get_extractor(features, max_keypoints, "cpu").fingerprint,
+                "max_keypoints": max_keypoints, "resize_max": resize_max, "pairs": pairs, "num_neighbors": num_neighbors,
                 "use_priors": use_priors, "camera_mode": camera_mode,
                 "gps_std_m": list(gps_std), "georef_vertical": georef_vertical}
     if overwrite:
@@ -263,7 +267,8 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
     timer = _Timer(state)
 
     # 1. features. Unreadable or too small photos are skipped there with a warning each.
-    key = _digest(names, settings["features"], max_keypoints, resize_max)
+    key = _digest(names, settings["features"], settings["feature_fingerprint"], max_keypoints,
+                  resize_max)
     if state.done("extract", key) and feature_path.is_file():
         timer.skip("extract")
     else:
