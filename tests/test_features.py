@@ -204,7 +204,12 @@ def test_model_fingerprint_follows_the_weights(tmp_path):
     assert fa == extractors.get_extractor(str(a), max_keypoints=100, device="cpu").fingerprint
     assert fa != extractors.get_extractor(str(b), max_keypoints=100, device="cpu").fingerprint
     assert fa != extractors.get_extractor(str(a), max_keypoints=50, device="cpu").fingerprint
-    assert extractors.get_extractor("sift", max_keypoints=100).fingerprint == "sift-n100"
+    import cv2
+    assert extractors.get_extractor("sift", max_keypoints=100).fingerprint == \
+        f"sift-n100-cv{cv2.__version__}"
+    # the conf of a features file records the same: weights digest or library version
+    assert extractors.conf_version(str(a)) == fa.rsplit("-", 1)[1]
+    assert extractors.conf_version("sift") == f"cv{cv2.__version__}"
 
 
 # ---------------------------------------------------------------- resizing

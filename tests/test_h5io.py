@@ -213,3 +213,19 @@ def test_image_without_keypoints_round_trips(tmp_path):
     assert h5io.list_names(path) == ["blank.png"]
     with pytest.raises(ValueError):
         h5io.write_features(path, "bad.png", {**empty, "descriptors": np.zeros((3, 128))}, (1, 1))
+
+
+def test_marked_but_incomplete_groups_are_repaired(tmp_path, caplog):
+    """HDF5 may write metadata out of order before a SIGKILL: a done-marked group can lack a
+    dataset or hold arrays of different lengths. Reopening removes such groups."""
+    path = tmp_path / "f.h5"
+    with h5io.open_output(path, "features", CONF) as f:
+        for name in ("a.jpg", "b.jpg", "c.jpg"):
+            h5io.write_features(f, name, _pred(5), (4, 4))
+        del f["b.jpg/descriptors"]
+        del f["c.jpg/scores"]
+        f["c.jpg"].create_dataset("scores", data=np.ones(3, np.float32))
+    with caplog.at_level(logging.WARNING):
+        with h5io.open_output(path, "features", CONF) as f:
+            assert h5io.list_names(f) == ["a.jpg"]
+    assert "removed 2 half-written" in caplog.text

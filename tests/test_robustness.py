@@ -198,6 +198,17 @@ def test_features_of_another_conf_are_not_mixed(tmp_path, capsys):
     assert "feats-sift" in line and "feats-orb" in line
 
 
+def test_features_of_other_weights_or_library_are_not_mixed(tmp_path, capsys, monkeypatch):
+    """Same conf name, other weights or library release (an upgrade): the file is not extended."""
+    from drkf_sfm.features import extractors
+    d = tmp_path / "images"
+    _strip(d, 2)
+    assert _run(["extract", d, "-o", tmp_path / "f.h5", *SIFT]) == 0
+    monkeypatch.setattr(extractors, "conf_version", lambda name: "cv99.0.0")
+    line = _one_line_error(capsys, ["extract", d, "-o", tmp_path / "f.h5", *SIFT])
+    assert "model.version: cv" in line and "-> cv99.0.0" in line and "--overwrite" in line
+
+
 def test_exif_orientation_is_ignored_consistently_with_colmap(tmp_path, caplog):
     """Orientation 6 (rotate 90 deg on display): extraction and COLMAP both keep the raw frame."""
     d = tmp_path / "images"

@@ -1,6 +1,6 @@
 """Named extraction confs (hloc style), built on demand so no mutable module-level dicts leak.
 
-A conf is ``{"output", "model": {"name", "max_keypoints"[, "upsample"]}, "preprocessing": {"grayscale",
+A conf is ``{"output", "model": {"name", "max_keypoints"[, "upsample", "version"]}, "preprocessing": {"grayscale",
 "resize_max", "interpolation"}}``. ``output`` encodes the settings (e.g.
 ``feats-drkf-n4096-r1600``) so files made with different settings never collide, and
 ``identity`` is what a features file records to refuse being extended by another conf.
@@ -51,6 +51,11 @@ def make_conf(name: str, max_keypoints: int = 4096, resize_max: int | None = 160
     model = {"name": name, "max_keypoints": int(max_keypoints)}
     if name.endswith(".pt") or name in MODEL_CONFS:
         model["upsample"] = UPSAMPLE
+    from .extractors import conf_version  # here: extractors imports this module
+
+    version = conf_version(name)
+    if version:  # weights digest or library version: a new one must not extend an old file
+        model["version"] = version
     return {
         "output": f"feats-{_slug(name)}-n{max_keypoints}{r}",
         "model": model,

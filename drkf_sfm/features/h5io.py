@@ -21,6 +21,9 @@ Crash safety (hloc issue #40), the simplest scheme that a test can kill:
    finished item.
 2. Each group gets the attribute ``done`` written last. ``open_output`` deletes groups without
    it (and then-empty parents): those are the item that was being written when the run died.
+   HDF5 may write metadata to disk in any order between flushes, so a group that has the
+   marker but lacks a dataset, or whose arrays disagree in length, is deleted too (seen once
+   in the SIGKILL test under heavy load: a KeyError on reading back).
 3. The file is written with HDF5's default (earliest) format, not ``libver="latest"``: the
    newer superblock records "open for writing" and a SIGKILLed writer leaves a file that HDF5
    refuses to open without the ``h5clear`` tool. Killing a writer that flushes per item was
@@ -146,9 +149,9 @@ def open_output(path: str | Path, kind: str, conf_json: str, overwrite: bool = F
         if old_kind != kind:
             raise UserError(f"{path} is a {old_kind} file, not a {kind} file")
         if old != conf_json:
-            raise UserError(f"{path} was written with {_label(old)}, not {_label(conf_json)}; "
-                            "use --overwrite or another output file")
-        removed = repair(f)
+            raise UserError(f"{path} was written with {_label(old)}, not {_label(conf_json)}"
+                            f"{_difference(old, conf_json)}; use --overwrite or another output file")
+        removed = repair(f, kind)
         if removed:
             logger.warning(f"warning: {path}: removed {len(removed)} half-written group(s) "
                            f"({', '.join(removed[:3])}) left by an interrupted run")
@@ -157,6 +160,22 @@ def open_output(path: str | Path, kind: str, conf_json: str, overwrite: bool = F
         f.close()
         raise
     return f
+
+
+def _difference(old_json: str, new_json: str) -> str:
+    """`` (model.version: a -> b)``: the settings that differ, when the labels look alike."""
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in (d.items() if isinstance(d, dict) else ()):
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+    try:
+        a, b = flat(json.loads(old_json)), flat(json.loads(new_json))
+    except (ValueError, TypeError):
+        return ""
+    diff = [f"{k}: {a.get(k)} -> {b.get(k)}" for k in sorted(set(a) | set(b))
+            if a.get(k) != b.get(k) and not k.startswith("output")]
+    return f" ({'; '.join(diff[:3])})" if diff else ""
 
 
 def _label(conf_json: str) -> str:
@@ -188,9 +207,29 @@ def _leaf_groups(f: h5py.Group) -> list[h5py.Group]:
     return out
 
 
-def repair(f: h5py.File) -> list[str]:
-    """Delete groups without the done-marker and empty groups; returns the removed names."""
-    removed = [g.name.lstrip("/") for g in _leaf_groups(f) if g.name != "/" and DONE not in g.attrs]
+# What a finished item holds. HDF5 may write metadata to disk in any order between flushes, so
+# after a SIGKILL a group can carry its done-marker while a dataset is missing or cut short.
+_REQUIRED = {"features": ("keypoints", "descriptors", "image_size"), "matches": ("matches0",)}
+
+
+def _complete(g: h5py.Group, kind: str | None) -> bool:
+    if DONE not in g.attrs:
+        return False
+    try:
+        if kind == "features":
+            n = g["keypoints"].shape[0]
+            return g["descriptors"].shape[-1] == n and g["image_size"].shape == (2,) and \
+                all(g[k].shape[:1] == (n,) for k in g if isinstance(g[k], h5py.Dataset)
+                    and k not in ("descriptors", "image_size", "keypoints"))
+        return all(k in g for k in _REQUIRED.get(kind, ()))
+    except (KeyError, OSError, ValueError):
+        return False
+
+
+def repair(f: h5py.File, kind: str | None = None) -> list[str]:
+    """Delete unfinished groups (no done-marker or, for ``kind``, missing / inconsistent
+    datasets) and empty groups; returns the removed names."""
+    removed = [g.name.lstrip("/") for g in _leaf_groups(f) if g.name != "/" and not _complete(g, kind)]
     for name in removed:
         del f[name]
 
