@@ -200,11 +200,11 @@ def run_ours(image_dir: Path, folder: Path, features: str, use_priors: bool,
     ``share_from``: a finished run of ours on the same photos and features whose features,
     pairs and matches are copied in first, so that only import and mapping run again.
     """
-    from drkf_sfm.features.extractors import get_extractor
+    from drkf_sfm.features.extractors import fingerprint_of
 
     # the fingerprint (weights digest) so that retrained weights are not "finished earlier"
     settings = {"pipeline": "ours", "features": features,
-                "feature_fingerprint": get_extractor(features, max_keypoints, "cpu").fingerprint,
+                "feature_fingerprint": fingerprint_of(features, max_keypoints),
                 "use_priors": use_priors,
                 "pairs": "gps", "num_neighbors": num_neighbors,
                 "max_keypoints": max_keypoints, "resize_max": resize_max}

@@ -210,6 +210,10 @@ def test_model_fingerprint_follows_the_weights(tmp_path):
     # the conf of a features file records the same: weights digest or library version
     assert extractors.conf_version(str(a)) == fa.rsplit("-", 1)[1]
     assert extractors.conf_version("sift") == f"cv{cv2.__version__}"
+    # and resumable stages read it without building the extractor
+    for name, k in ((str(a), 100), ("drkf", 64), ("sift", 100), ("colmap-sift", 50)):
+        assert extractors.fingerprint_of(name, k) == \
+            extractors.get_extractor(name, max_keypoints=k, device="cpu").fingerprint
 
 
 # ---------------------------------------------------------------- resizing

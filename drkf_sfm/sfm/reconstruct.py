@@ -38,9 +38,9 @@ MAX_EXHAUSTIVE = 60
 # RANSAC inlier threshold (m) for the Sim3 to GPS: ~3x the horizontal GPS error.
 GEOREF_MAX_ERROR = 15.0
 
-# Settings that change what is in features.h5: a different value cannot resume that file.
-# a change in any of these makes features.h5 stale; the fingerprint covers new weights (an
-# upgrade of the package) and library versions, which the conf name alone does not
+# Settings that change what is in features.h5: a different value cannot resume that file. The
+# fingerprint covers new weights (an upgraded package) and library versions, which the conf
+# name alone does not.
 _FEATURE_SETTINGS = ("features", "feature_fingerprint", "max_keypoints", "resize_max")
 
 
@@ -240,17 +240,16 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
          gps_std: tuple[float, float], georef_vertical: str
          ) -> pycolmap.Reconstruction | None:
     from ..features import extract
-    from ..features.extractors import get_extractor
+    from ..features.extractors import fingerprint_of
     from ..matching import match as matcher
     from ..matching import pairs as pairs_mod
 
     feature_path, pairs_path = out / "features.h5", out / "pairs.txt"
     match_path, db_path = out / "matches.h5", out / "database.db"
     state = _State(out / "state.json")
-    settings = {"features": features,
-                "feature_fingerprint": get_extractor(features, max_keypoints, "cpu").fingerprint,
-                "max_keypoints": max_keypoints, "resize_max": resize_max, "pairs": pairs, "num_neighbors": num_neighbors,
-                "use_priors": use_priors, "camera_mode": camera_mode,
+    settings = {"features": features, "feature_fingerprint": fingerprint_of(features, max_keypoints),
+                "max_keypoints": max_keypoints, "resize_max": resize_max, "pairs": pairs,
+                "num_neighbors": num_neighbors, "use_priors": use_priors, "camera_mode": camera_mode,
                 "gps_std_m": list(gps_std), "georef_vertical": georef_vertical}
     if overwrite:
         for p in (pairs_path, db_path, out / "state.json"):
