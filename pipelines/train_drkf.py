@@ -43,7 +43,7 @@ import torch
 from drkf_sfm.models import MOFA, WEIGHTS_DIR, load_model
 from drkf_sfm.train.data import default_train_dirs, load_images
 from drkf_sfm.train.loop import TrainConfig, train
-from drkf_sfm.train.validate import keypoint_mma
+from drkf_sfm.train.validate import describe, held_out_metrics
 
 RECIPES = {
     # base from scratch; students start from base (see README, "Training"); ablation runs are short
@@ -144,13 +144,8 @@ def main() -> None:
     models = {k: load_model(str(v)) for k, v in runs.items()}
     models["mofa(base)"] = MOFA(models["base"], 4)
     for k, m in models.items():
-        metrics[k] = {}
-        for s in ("upright", "rotated"):
-            at1, at3 = keypoint_mma(m, val_images, rotated=s == "rotated", threshold=(1.0, 3.0))
-            metrics[k].update({f"kp_mma1_{s}": round(at1, 3), f"kp_mma3_{s}": round(at3, 3)})
-        v = metrics[k]
-        print(f"{k:12s} held-out keypoint MMA@1/3px: upright {v['kp_mma1_upright']:.3f}/"
-              f"{v['kp_mma3_upright']:.3f} rotated {v['kp_mma1_rotated']:.3f}/{v['kp_mma3_rotated']:.3f}")
+        metrics[k] = held_out_metrics(m, val_images)
+        print(f"{k:12s} held-out keypoint {describe(metrics[k])}")
     (args.output / "validation.json").write_text(json.dumps(metrics, indent=2))
 
     if args.ship:

@@ -2,7 +2,7 @@
 
     python pipelines/validate_weights.py WEIGHTS.pt|NAME [...] [--threads 1]
 
-The metric of the model card (``drkf_sfm.train.validate.keypoint_mma``: 32 generated pairs of
+The metric of the model card (``drkf_sfm.train.validate.held_out_metrics``: 32 generated pairs of
 every 10th seneca/lewis photo, which training never sees, 512 keypoints, mutual NN), for
 comparing a run against the shipped models without re-running the recipe.
 """
@@ -18,7 +18,7 @@ import torch
 from drkf_sfm.errors import UserError
 from drkf_sfm.models import load_model
 from drkf_sfm.train.data import default_train_dirs, load_images
-from drkf_sfm.train.validate import keypoint_mma
+from drkf_sfm.train.validate import describe, held_out_metrics
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,13 +35,8 @@ def main(argv: list[str] | None = None) -> int:
         except (UserError, FileNotFoundError, OSError) as e:
             print(f"validate_weights: error: {w}: {e}", file=sys.stderr)
             return 2
-        out[w] = {}
-        for split in ("upright", "rotated"):
-            at1, at3 = keypoint_mma(model, val, rotated=split == "rotated", threshold=(1.0, 3.0))
-            out[w].update({f"kp_mma1_{split}": round(at1, 3), f"kp_mma3_{split}": round(at3, 3)})
-        v = out[w]
-        print(f"{w}: MMA@1/3px upright {v['kp_mma1_upright']:.3f}/{v['kp_mma3_upright']:.3f} "
-              f"rotated {v['kp_mma1_rotated']:.3f}/{v['kp_mma3_rotated']:.3f}", flush=True)
+        out[w] = held_out_metrics(model, val)
+        print(f"{w}: {describe(out[w])}", flush=True)
     print(json.dumps(out))
     return 0
 

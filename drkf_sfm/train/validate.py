@@ -43,3 +43,18 @@ def keypoint_mma(model, images: list[np.ndarray], n_pairs: int = 32, crop: int =
         scores.append([float((err < t).float().mean()) for t in thresholds])
     means = tuple(float(v) for v in np.mean(scores, axis=0))
     return means if isinstance(threshold, tuple) else means[0]
+
+
+def held_out_metrics(model, images: list[np.ndarray]) -> dict[str, float]:
+    """The model card's validation: ``kp_mma{1,3}_{upright,rotated}`` on ``images``."""
+    out = {}
+    for split in ("upright", "rotated"):
+        at1, at3 = keypoint_mma(model, images, rotated=split == "rotated", threshold=(1.0, 3.0))
+        out.update({f"kp_mma1_{split}": round(at1, 3), f"kp_mma3_{split}": round(at3, 3)})
+    return out
+
+
+def describe(metrics: dict[str, float]) -> str:
+    """One line of ``held_out_metrics``."""
+    return (f"MMA@1/3px upright {metrics['kp_mma1_upright']:.3f}/{metrics['kp_mma3_upright']:.3f} "
+            f"rotated {metrics['kp_mma1_rotated']:.3f}/{metrics['kp_mma3_rotated']:.3f}")
