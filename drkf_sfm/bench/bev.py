@@ -826,23 +826,36 @@ def summarize(records: Sequence[Mapping[str, Any]], bin_deg: float,
     return out
 
 
+def matched_keypoints(f0: Mapping[str, np.ndarray], f1: Mapping[str, np.ndarray], m0: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) float64 keypoints of image 0 and image 1 for the matches ``m0`` (-1 = none)."""
+    valid = np.flatnonzero(m0 >= 0)
+    return (f0["keypoints"][valid].astype(np.float64),
+            f1["keypoints"][m0[valid]].astype(np.float64))
+
+
+def match_reprojection(kp0: np.ndarray, kp1: np.ndarray, depth0: np.ndarray | None,
+                       cam0: Mapping[str, Any], cam1: Mapping[str, Any]) -> np.ndarray:
+    """``reprojection_errors`` of matched keypoints, all NaN when image 0 has no depth map."""
+    if depth0 is None:
+        return np.full(len(kp0), np.nan)
+    return reprojection_errors(kp0, kp1, depth0, cam0, cam1)
+
+
 def evaluate_pair(f0: Mapping[str, np.ndarray], f1: Mapping[str, np.ndarray], m0: np.ndarray,
                   cam0: Mapping[str, Any], cam1: Mapping[str, Any], size0: tuple[int, int],
                   size1: tuple[int, int], depth0: np.ndarray | None = None
                   ) -> tuple[dict[str, Any], np.ndarray]:
     """Pose errors of one matched pair, and the per-match reprojection errors (NaN = no depth)."""
-    valid = np.flatnonzero(m0 >= 0)
-    kp0 = f0["keypoints"][valid].astype(np.float64)
-    kp1 = f1["keypoints"][m0[valid]].astype(np.float64)
+    kp0, kp1 = matched_keypoints(f0, f1, m0)
     R_gt, t_gt = pose.relative_pose(cam0["R"], cam0["t"], cam1["R"], cam1["t"])
     est = pose.estimate_relative_pose(kp0, kp1, np.asarray(cam0["K"]), np.asarray(cam1["K"]),
                                       size0, size1)
     e_rot, e_trans = pose.pose_errors(R_gt, t_gt, est)
-    reproj = (reprojection_errors(kp0, kp1, depth0, cam0, cam1) if depth0 is not None
-              else np.full(len(kp0), np.nan))
+    reproj = match_reprojection(kp0, kp1, depth0, cam0, cam1)
     checked = np.isfinite(reproj)
     rec = {"n_keypoints": [len(f0["keypoints"]), len(f1["keypoints"])],
-           "n_matches": int(len(valid)),
+           "n_matches": int(len(kp0)),
            "n_inliers": int(est.inliers.sum()) if est is not None else 0,
            "err_rot": _finite(e_rot), "err_trans": _finite(e_trans),
            "n_depth_checked": int(checked.sum()),
@@ -1014,20 +1027,15 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
             else:
                 reused += 1
                 if picture:
-                    valid = np.flatnonzero(m0 >= 0)
-                    reproj = (reprojection_errors(f0["keypoints"][valid].astype(np.float64),
-                                                  f1["keypoints"][m0[valid]].astype(np.float64),
-                                                  depth0, c0, c1)
-                              if depth0 is not None else np.full(len(valid), np.nan))
+                    reproj = match_reprojection(*matched_keypoints(f0, f1, m0), depth0, c0, c1)
             rec = {"image0": p["image0"], "image1": p["image1"], "rotation_deg": p["rotation_deg"],
                    "distance_m": p["distance_m"], "synthetic": p["synthetic"], **rec}
             records.append(rec)
             if picture:
                 from ..features.images import read_image
-                valid = np.flatnonzero(m0 >= 0)
                 err = (f"{rec['err_rot']:.2f} deg" if rec["err_rot"] is not None else "failed")
                 draw_matches(read_image(root / c0["file"]), read_image(root / c1["file"]),
-                             f0["keypoints"][valid], f1["keypoints"][m0[valid]], reproj,
+                             *matched_keypoints(f0, f1, m0), reproj,
                              output / "matches" / _safe(name)
                              / f"{i:04d}_{p['rotation_deg']:05.1f}deg.jpg",
                              f"{name}: {p['rotation_deg']:.1f} deg, {rec['n_matches']} matches, "
