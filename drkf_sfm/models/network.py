@@ -41,7 +41,8 @@ class NetConfig:
     desc_dim: int = 128
     # Full-resolution branch of the detector (see module docstring), on in the shipped recipe:
     # trained from scratch with it, base's held-out keypoint MMA@3 rose from 0.302 / 0.248
-    # (upright / rotated) to 0.342 / 0.296 (model card; README, "Training").
+    # (upright / rotated) to 0.342 / 0.296 (README, "Training"; the current model card,
+    # re-validated with the same weights, reads 0.345 / 0.294).
     fine_detector: bool = True
 
     def to_dict(self) -> dict:
