@@ -1,0 +1,62 @@
+"""pipelines/bev_table.py: rotation ranges, the per-method row and the paired comparison."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("bev_table", ROOT / "pipelines" / "bev_table.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+bt = _load()
+
+
+def _rec(rot, err, synthetic=False):
+    return {"rotation_deg": rot, "synthetic": synthetic, "err_rot": err, "err_trans": err,
+            "n_matches": 100, "n_inliers": 40, "match_precision": 0.5}
+
+
+def test_near_axis():
+    assert bt.near_axis(0.0) and bt.near_axis(359.0) and bt.near_axis(165.0) and bt.near_axis(200.0)
+    assert not bt.near_axis(90.0) and not bt.near_axis(21.0) and not bt.near_axis(300.0)
+
+
+def test_table_splits_by_source_and_range(tmp_path):
+    # near-axis real pair perfect, other real pair failed, synthetic pair at 5.5 (half the thresholds)
+    recs = [_rec(3.0, 0.0), _rec(90.0, None), _rec(120.0, 5.5, synthetic=True)]
+    (tmp_path / "pairs-m.json").write_text(json.dumps(recs))
+    line = bt.table([tmp_path]).splitlines()[-1]
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[:2] == ["m", "3"]
+    assert float(cells[4]) == pytest.approx((1.0 + 0.0 + 0.5) / 3)  # both, overall
+    assert float(cells[5]) == pytest.approx(0.5)   # real: one perfect, one failed
+    assert float(cells[6]) == pytest.approx(0.5)   # synthetic: below thresholds 6..10
+    assert (float(cells[7]), float(cells[8])) == (1.0, 0.0)
+    with pytest.raises(SystemExit):
+        bt.table([tmp_path], ["other"])
+
+
+def test_paired_counts(tmp_path):
+    def write(name, errs):
+        d = tmp_path / name
+        d.mkdir()
+        lines = [json.dumps({"key": f"k{i}", "record": {"err_rot": e, "err_trans": e}})
+                 for i, e in enumerate(errs)]
+        (d / "pairs.jsonl").write_text("\n".join(lines) + "\n")
+        return d
+
+    a = write("a", [1.0, 1.0, 1.0, 9.0])
+    b = write("b", [1.0, 9.0, None, 1.0, 2.0])  # k4 is not common
+    out = bt.paired(a, b)
+    assert out.startswith("4 common pairs") and "only a 2, only b 1" in out
+    assert "p = 1.000" in out
