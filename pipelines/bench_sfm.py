@@ -41,6 +41,7 @@ import pycolmap  # noqa: E402
 
 from drkf_sfm.errors import UserError  # noqa: E402
 from drkf_sfm.sfm import exif, georef, mapping, reconstruct, report  # noqa: E402
+from drkf_sfm.sfm.database import DEFAULT_CAMERA_MODEL  # noqa: E402
 
 PEER_MATCHING = ("exhaustive", "spatial")
 BENCH_FILE = "bench.json"
@@ -207,7 +208,8 @@ def run_ours(image_dir: Path, folder: Path, features: str, use_priors: bool,
                 "feature_fingerprint": fingerprint_of(features, max_keypoints),
                 "use_priors": use_priors,
                 "pairs": "gps", "num_neighbors": num_neighbors,
-                "max_keypoints": max_keypoints, "resize_max": resize_max}
+                "max_keypoints": max_keypoints, "resize_max": resize_max,
+                "camera_model": DEFAULT_CAMERA_MODEL}
     done = None if overwrite else _finished(folder, settings)
     if done:
         log(f"{folder.name}: finished earlier, reused ({done['wall_s']:.0f} s then)")

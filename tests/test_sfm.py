@@ -272,7 +272,8 @@ def test_database_round_trip_of_hloc_files(tmp_path, camera_mode, num_cameras):
         assert sorted(ids) == names
         assert db.num_cameras() == num_cameras
         for cam in db.read_all_cameras():
-            assert cam.model.name == "SIMPLE_RADIAL" and cam.has_prior_focal_length
+            assert cam.model.name == database.DEFAULT_CAMERA_MODEL == "OPENCV"
+            assert cam.has_prior_focal_length and not np.any(cam.params[4:])  # no distortion yet
             assert cam.mean_focal_length() == pytest.approx(CALITERRA_FOCAL_PX, rel=1e-6)
         for n in names:
             got = db.read_keypoints(ids[n])
@@ -292,7 +293,7 @@ def test_database_round_trip_of_hloc_files(tmp_path, camera_mode, num_cameras):
 
 
 @needs_data
-def test_import_without_priors_and_bad_camera_mode(tmp_path):
+def test_import_without_priors_other_camera_model_and_bad_options(tmp_path):
     images = tmp_path / "images"
     images.mkdir()
     names = ["IMG_9392.jpg", "IMG_9393.jpg", "IMG_9394.jpg"]
@@ -300,13 +301,17 @@ def test_import_without_priors_and_bad_camera_mode(tmp_path):
         shutil.copy(CALITERRA / n, images / n)
     feats, matches, pairs, *_ = _write_hloc_files(tmp_path, names, np.random.default_rng(2))
     db_path = database.import_features(images, tmp_path / "db.db", feats, matches, pairs,
-                                       gps_std=None)
+                                       gps_std=None, camera_model="SIMPLE_RADIAL")
     with pycolmap.Database.open(str(db_path)) as db:
         assert db.num_pose_priors() == 0 and db.num_images() == 3
+        assert [c.model.name for c in db.read_all_cameras()] == ["SIMPLE_RADIAL"]
     from drkf_sfm.errors import UserError
     with pytest.raises(UserError, match="camera mode"):
         database.import_features(images, tmp_path / "db2.db", feats, matches, pairs,
                                  camera_mode="auto")
+    with pytest.raises(UserError, match="camera model"):
+        database.import_features(images, tmp_path / "db2.db", feats, matches, pairs,
+                                 camera_model="BROWN")
 
 
 def test_suspect_images_flag_far_off_cameras_only():

@@ -19,7 +19,7 @@ matches and scores the pose mAA (``pose.py``). Layout of a BEV folder::
 
 - **Cameras.** ``R``, ``t`` are COLMAP's ``cam_from_world`` (``x_cam = R X + t``) in the local
   ENU frame of ``meta.origin`` (metres, x east, y north, z up); ``center = -R^T t``. ``K`` is
-  the PINHOLE matrix of the *undistorted* picture ``file``: COLMAP's SIMPLE_RADIAL distortion is
+  the PINHOLE matrix of the *undistorted* picture ``file``: the model's lens distortion is
   removed by ``pycolmap.undistort_images`` rather than ignored, so the pinhole model is exact.
   ``K`` uses the extractors' pixel convention (top-left pixel centre at (0, 0)), i.e. COLMAP's
   cx, cy minus 0.5. Paths are relative to the folder of ``bev.json``.
@@ -67,6 +67,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import UserError
+from ..sfm.database import DEFAULT_CAMERA_MODEL
 from . import pose
 
 logger = logging.getLogger(__name__)
@@ -507,6 +508,7 @@ class BuildOptions:
     max_keypoints: int = 4096
     resize_max: int = 1600
     num_neighbors: int = 20
+    camera_model: str = DEFAULT_CAMERA_MODEL
     device: str = "auto"
 
 
@@ -582,7 +584,8 @@ def build(image_dir: str | Path, output: str | Path, options: BuildOptions | Non
     logger.info("[bev] reconstruction with GPS priors (%s features) in %s", o.gt_features, sfm_dir)
     rec = reconstruct(image_dir, sfm_dir, features=o.gt_features, pairs="gps",
                       num_neighbors=o.num_neighbors, max_keypoints=o.max_keypoints,
-                      resize_max=o.resize_max, device=o.device, use_priors=True)
+                      resize_max=o.resize_max, device=o.device, use_priors=True,
+                      camera_model=o.camera_model)
     if rec is None:
         raise UserError(f"the reconstruction in {sfm_dir} failed; see its report.json")
     geo = _sfm_georegistration(sfm_dir)

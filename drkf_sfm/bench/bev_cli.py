@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..sfm.database import CAMERA_MODELS, DEFAULT_CAMERA_MODEL
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``bev-build`` and ``bev-eval`` to the ``drkf-sfm`` command."""
@@ -35,6 +37,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-keypoints", type=int, default=4096, help="keypoints of the reconstruction")
     p.add_argument("--resize-max", type=int, default=1600,
                    help="long side (px) for the reconstruction's features")
+    p.add_argument("--camera-model", choices=CAMERA_MODELS, default=DEFAULT_CAMERA_MODEL,
+                   help="camera model of the reconstruction (default %(default)s)")
     p.add_argument("--device", default="auto", help="device for learned features")
     p.set_defaults(func=_build)
 
@@ -67,7 +71,7 @@ def _build(args: argparse.Namespace) -> int:
                         pairs_per_bin=args.pairs_per_bin, seed=args.seed,
                         synthetic_roll=args.synthetic_roll, min_covisible=args.min_covisible,
                         max_keypoints=args.max_keypoints, resize_max=args.resize_max,
-                        device=args.device)
+                        camera_model=args.camera_model, device=args.device)
     data = build(args.images, args.output, opts, sfm_dir=args.sfm_dir)
     m = data["meta"]
     print(counts_table(m))

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import UserError
-from .database import CAMERA_MODES, DEFAULT_GPS_STD
+from .database import CAMERA_MODELS, CAMERA_MODES, DEFAULT_CAMERA_MODEL, DEFAULT_GPS_STD
 
 DEFAULT_FEATURES = "drkf"
 
@@ -14,6 +14,8 @@ DEFAULT_FEATURES = "drkf"
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera-mode", choices=CAMERA_MODES, default="per-camera",
                    help="one camera per make/model/size (default), one for all, or per image")
+    p.add_argument("--camera-model", choices=CAMERA_MODELS, default=DEFAULT_CAMERA_MODEL,
+                   help="COLMAP camera model (default %(default)s: Brown-Conrady k1 k2 p1 p2)")
     p.add_argument("--gps-std", type=float, nargs=2, metavar=("H", "V"),
                    default=list(DEFAULT_GPS_STD),
                    help="GPS standard deviation in metres, horizontal and vertical "
@@ -85,7 +87,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
         num_neighbors=args.num_neighbors, max_keypoints=args.max_keypoints,
         resize_max=args.resize_max, device=args.device, use_priors=not args.no_priors,
         verbose=args.verbose, overwrite=args.overwrite, camera_mode=args.camera_mode,
-        gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical)
+        camera_model=args.camera_model, gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical)
     if rec is None:
         print("drkf-sfm reconstruct: no model could be built; see report.json")
         return 1
@@ -99,6 +101,7 @@ def _import(args: argparse.Namespace) -> int:
 
     database.import_features(args.images, args.database, args.features, args.matches,
                              args.pairs, camera_mode=args.camera_mode,
+                             camera_model=args.camera_model,
                              gps_std=None if args.no_priors else tuple(args.gps_std),
                              verbose=args.verbose)
     return 0

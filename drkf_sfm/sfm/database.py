@@ -25,6 +25,13 @@ from . import exif, georef
 logger = logging.getLogger(__name__)
 
 CAMERA_MODES = ("per-camera", "single", "per-image")
+# Brown-Conrady (k1, k2, p1, p2, separate fx/fy), the lens model drone photogrammetry uses
+# (OpenSfM/ODM "brown"): on caliterra's mapped model a bundle adjustment with it lowers the
+# mean reprojection error from 1.016 to 0.965 px (SIMPLE_RADIAL), on seneca from 0.753 to 0.744;
+# the decentring terms are what SIMPLE_RADIAL lacks. Refined from zero like COLMAP's own.
+DEFAULT_CAMERA_MODEL = "OPENCV"
+CAMERA_MODELS = ("OPENCV", "SIMPLE_RADIAL", "RADIAL", "PINHOLE", "SIMPLE_PINHOLE",
+                 "FULL_OPENCV", "OPENCV_FISHEYE", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE")
 
 # Default GPS standard deviations (metres). Consumer drone GPS is good to a few metres
 # horizontally, but caliterra's camera centres sit ~12 m (median) from EXIF after any
@@ -66,7 +73,7 @@ def import_features(image_dir: str | Path, database_path: str | Path,
                     feature_path: str | Path, match_path: str | Path,
                     pairs_path: str | Path, camera_mode: str = "per-camera",
                     gps_std: tuple[float, float] | None = DEFAULT_GPS_STD,
-                    camera_model: str = "SIMPLE_RADIAL",
+                    camera_model: str = DEFAULT_CAMERA_MODEL,
                     gps: Mapping[str, georef.LLA | None] | None = None,
                     min_match_score: float | None = None,
                     num_threads: int = 2, verbose: bool = False) -> Path:
@@ -79,6 +86,7 @@ def import_features(image_dir: str | Path, database_path: str | Path,
         pairs_path: the pairs to import (one ``name1 name2`` per line).
         camera_mode: ``per-camera`` (one camera per make/model/size/focal), ``single``
             or ``per-image``.
+        camera_model: a COLMAP camera model of ``CAMERA_MODELS``; distortion starts at zero.
         gps_std: (horizontal, vertical) GPS standard deviation in metres for the pose
             priors; None writes no priors.
         gps: GPS (lat, lon, alt) per image name; read from EXIF when None.
@@ -89,6 +97,9 @@ def import_features(image_dir: str | Path, database_path: str | Path,
     if camera_mode not in CAMERA_MODES:
         raise UserError(f"camera mode must be one of {', '.join(CAMERA_MODES)}, "
                         f"not {camera_mode!r}")
+    if camera_model not in CAMERA_MODELS:
+        raise UserError(f"camera model must be one of {', '.join(CAMERA_MODELS)}, "
+                        f"not {camera_model!r}")
     image_dir, database_path = Path(image_dir), Path(database_path)
     for p in (feature_path, match_path, pairs_path):
         if not Path(p).is_file():

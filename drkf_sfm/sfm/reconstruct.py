@@ -213,6 +213,7 @@ def main(image_dir: str | Path, output_dir: str | Path, features: str = "drkf",
          pairs: str = "gps", num_neighbors: int = 20, max_keypoints: int = 4096,
          resize_max: int = 1600, device: str = "auto", use_priors: bool = True,
          verbose: bool = False, overwrite: bool = False, camera_mode: str = "per-camera",
+         camera_model: str = database.DEFAULT_CAMERA_MODEL,
          gps_std: tuple[float, float] = database.DEFAULT_GPS_STD,
          georef_vertical: str = "auto") -> pycolmap.Reconstruction | None:
     """Run the whole pipeline; returns the (geo-registered) model, or None if mapping failed.
@@ -231,13 +232,13 @@ def main(image_dir: str | Path, output_dir: str | Path, features: str = "drkf",
     with output_lock(output_dir):
         return _run(image_dir, output_dir, names, features, pairs, num_neighbors,
                     max_keypoints, resize_max, device, use_priors, verbose, overwrite,
-                    camera_mode, gps_std, georef_vertical)
+                    camera_mode, camera_model, gps_std, georef_vertical)
 
 
 def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str,
          num_neighbors: int, max_keypoints: int, resize_max: int, device: str,
          use_priors: bool, verbose: bool, overwrite: bool, camera_mode: str,
-         gps_std: tuple[float, float], georef_vertical: str
+         camera_model: str, gps_std: tuple[float, float], georef_vertical: str
          ) -> pycolmap.Reconstruction | None:
     from ..features import extract
     from ..features.extractors import fingerprint_of
@@ -250,6 +251,7 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
     settings = {"features": features, "feature_fingerprint": fingerprint_of(features, max_keypoints),
                 "max_keypoints": max_keypoints, "resize_max": resize_max, "pairs": pairs,
                 "num_neighbors": num_neighbors, "use_priors": use_priors, "camera_mode": camera_mode,
+                "camera_model": camera_model,
                 "gps_std_m": list(gps_std), "georef_vertical": georef_vertical}
     if overwrite:
         for p in (pairs_path, db_path, out / "state.json"):
@@ -335,7 +337,9 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
         state.mark("match", key)
 
     # 4. COLMAP database
-    key = _digest(state.data["match"], camera_mode, list(gps_std) if priors else None)
+    # SIMPLE_RADIAL (the default before OPENCV) keeps its old key, so databases made then resume
+    key = _digest(state.data["match"], camera_mode, list(gps_std) if priors else None,
+                  *([camera_model] if camera_model != "SIMPLE_RADIAL" else []))
     if state.done("import", key) and db_path.is_file():
         timer.skip("import")
     else:
@@ -343,7 +347,7 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
         logger.info("[import] COLMAP database%s", " with GPS priors" if priors else "")
         with timer.stage("import"):
             database.import_features(image_dir, db_path, feature_path, match_path, pairs_path,
-                                     camera_mode=camera_mode,
+                                     camera_mode=camera_mode, camera_model=camera_model,
                                      gps_std=gps_std if priors else None, gps=gps,
                                      verbose=verbose)
         state.mark("import", key)
