@@ -158,30 +158,6 @@ def residual_pattern(res: Mapping[str, np.ndarray], gps_enu: Mapping[str, np.nda
     return out
 
 
-def centre_agreement(a: pycolmap.Reconstruction, b: pycolmap.Reconstruction
-                     ) -> dict[str, Any] | None:
-    """Camera-centre distance (m, in a's frame) after a least-squares Sim3 b -> a.
-
-    Both models are metric ENU after geo-registration, but the GPS fit of each is noisy; the
-    best Sim3 between the two shows how much the shapes themselves differ (e.g. whether
-    the GPS priors bend the model).
-    """
-    ca = {im.name: im.projection_center() for im in a.images.values() if im.has_pose}
-    cb = {im.name: im.projection_center() for im in b.images.values() if im.has_pose}
-    common = sorted(set(ca) & set(cb))
-    if len(common) < 3:
-        return None
-    src = np.array([cb[n] for n in common])
-    tgt = np.array([ca[n] for n in common])
-    sim = pycolmap.estimate_sim3d(src, tgt)
-    if sim is None:
-        return None
-    d = np.linalg.norm(np.array([sim * p for p in src]) - tgt, axis=1)
-    return {"common_images": len(common), "scale": float(sim.scale),
-            "median_m": float(np.median(d)), "max_m": float(np.max(d)),
-            "rms_m": float(np.sqrt(np.mean(d ** 2)))}
-
-
 # ----------------------------------------------------------------------------------------
 # Pipelines
 
@@ -647,7 +623,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in rows[1:]:
             model = Path(r["folder"]) / "sparse" / "0"
             if r["georegistered"] and mapping.is_complete(model):
-                a = centre_agreement(ref, pycolmap.Reconstruction(str(model)))
+                a = georef.centre_agreement(ref, pycolmap.Reconstruction(str(model)))
                 if a:
                     agreement[r["name"]] = a
     summary = {"images_dir": str(images), "num_images": len(names),

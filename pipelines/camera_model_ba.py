@@ -1,13 +1,15 @@
 """Bundle-adjust a finished model again under other camera models; print the reprojection error.
 
     python pipelines/camera_model_ba.py OUT/sparse/0 [--models SIMPLE_RADIAL,RADIAL,OPENCV]
+                                        [--against OTHER/sparse/0]
 
 How the default camera model of ``reconstruct`` was chosen: the same points, images and
 observations, each camera replaced by the given model (focal length, principal point and k1
 carried over, every other distortion term starting at zero), then one global
 ``pycolmap.bundle_adjustment`` with COLMAP's defaults (principal point fixed). A lower error at
 the same observations means the model explains the lens better, not that observations were
-dropped. Nothing is written.
+dropped. ``--against`` adds the camera-centre distance (after a least-squares Sim3) to another
+model of the same photos, to see whether a lens model changes the shape. Nothing is written.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 import pycolmap
 
 from drkf_sfm.sfm.database import CAMERA_MODELS, set_colmap_verbosity
+from drkf_sfm.sfm.georef import centre_agreement
 
 
 def convert(cam: pycolmap.Camera, model: str) -> pycolmap.Camera:
@@ -36,8 +39,9 @@ def convert(cam: pycolmap.Camera, model: str) -> pycolmap.Camera:
     return new
 
 
-def rerun(model_dir: Path, model: str) -> tuple[float, float, list[float]]:
-    """(mean reprojection error before, after, the camera's parameters) under ``model``."""
+def rerun(model_dir: Path, model: str
+          ) -> tuple[float, float, list[float], pycolmap.Reconstruction]:
+    """(error before, error after, the camera's parameters, the model) under ``model``."""
     rec = pycolmap.Reconstruction(str(model_dir))
     for cid, cam in list(rec.cameras.items()):
         rec.cameras[cid] = convert(cam, model)
@@ -46,17 +50,23 @@ def rerun(model_dir: Path, model: str) -> tuple[float, float, list[float]]:
     opts.print_summary = False
     pycolmap.bundle_adjustment(rec, opts)
     params = [float(p) for p in next(iter(rec.cameras.values())).params]
-    return before, rec.compute_mean_reprojection_error(), params
+    return before, rec.compute_mean_reprojection_error(), params, rec
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("model", type=Path, help="a COLMAP model folder (e.g. OUT/sparse/0)")
     p.add_argument("--models", default="SIMPLE_RADIAL,RADIAL,OPENCV")
+    p.add_argument("--against", type=Path, default=None,
+                   help="another model of the same photos: camera-centre agreement after a Sim3")
     args = p.parse_args(argv)
-    if not (args.model / "images.bin").is_file() and not (args.model / "images.txt").is_file():
-        print(f"camera_model_ba: error: {args.model} is not a COLMAP model folder", file=sys.stderr)
-        return 2
+    for folder in (args.model, args.against):
+        if folder is not None and not (folder / "images.bin").is_file() \
+                and not (folder / "images.txt").is_file():
+            print(f"camera_model_ba: error: {folder} is not a COLMAP model folder",
+                  file=sys.stderr)
+            return 2
+    other = pycolmap.Reconstruction(str(args.against)) if args.against else None
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     bad = [m for m in models if m not in CAMERA_MODELS]
     if bad:
@@ -64,12 +74,17 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     set_colmap_verbosity(False)
-    print("| camera model | mean reprojection error before / after BA (px) | parameters |")
-    print("|---|---|---|")
+    extra = " centres vs --against: median / max (m), scale |" if other else ""
+    print("| camera model | mean reprojection error before / after BA (px) | parameters |" + extra)
+    print("|---|---|---|" + ("---|" if other else ""))
     for m in models:
-        before, after, params = rerun(args.model, m)
-        print(f"| {m} | {before:.3f} / {after:.3f} | {', '.join(f'{v:.5g}' for v in params)} |",
-              flush=True)
+        before, after, params, rec = rerun(args.model, m)
+        line = f"| {m} | {before:.3f} / {after:.3f} | {', '.join(f'{v:.5g}' for v in params)} |"
+        if other is not None:
+            a = centre_agreement(other, rec)
+            line += (" - |" if a is None else
+                     f" {a['median_m']:.2f} / {a['max_m']:.2f}, {a['scale']:.4f} |")
+        print(line, flush=True)
     return 0
 
 

@@ -305,3 +305,27 @@ def georegister(rec: pycolmap.Reconstruction, gps: Mapping[str, LLA | None],
     result.nadir_tilt_deg = float(np.degrees(np.arccos(np.clip(
         -views.mean(axis=0)[2] / np.linalg.norm(views.mean(axis=0)), -1, 1))))
     return result
+
+
+def centre_agreement(a: pycolmap.Reconstruction, b: pycolmap.Reconstruction
+                     ) -> dict[str, Any] | None:
+    """Camera-centre distance (m, in a's frame) after a least-squares Sim3 b -> a.
+
+    Both models are metric ENU after geo-registration, but the GPS fit of each is noisy; the
+    best Sim3 between the two shows how much the shapes themselves differ (e.g. whether
+    the GPS priors bend the model).
+    """
+    ca = {im.name: im.projection_center() for im in a.images.values() if im.has_pose}
+    cb = {im.name: im.projection_center() for im in b.images.values() if im.has_pose}
+    common = sorted(set(ca) & set(cb))
+    if len(common) < 3:
+        return None
+    src = np.array([cb[n] for n in common])
+    tgt = np.array([ca[n] for n in common])
+    sim = pycolmap.estimate_sim3d(src, tgt)
+    if sim is None:
+        return None
+    d = np.linalg.norm(np.array([sim * p for p in src]) - tgt, axis=1)
+    return {"common_images": len(common), "scale": float(sim.scale),
+            "median_m": float(np.median(d)), "max_m": float(np.max(d)),
+            "rms_m": float(np.sqrt(np.mean(d ** 2)))}
