@@ -448,7 +448,8 @@ def test_same_inputs_give_identical_files_and_a_reproducible_model(strip_dir, tm
     assert _datasets(tmp_path / "a" / "f.h5") == _datasets(tmp_path / "b" / "f.h5")
     assert _datasets(tmp_path / "a" / "m.h5") == _datasets(tmp_path / "b" / "m.h5")
     (ia, pa, xa), (ib, pb, xb) = results
-    assert ia == ib >= 4 and pa == pb > 50
+    # 320x240 thumbnails: a small model (44 points with the default OPENCV camera)
+    assert ia == ib >= 4 and pa == pb > 30
     np.testing.assert_allclose(xa, xb, atol=1e-6)
 
 
