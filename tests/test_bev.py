@@ -543,3 +543,23 @@ def test_end_to_end_on_caliterra_subset(tmp_path):
     res = bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res", max_keypoints=1024, max_pairs=6,
                        progress=False, num_pictures=1)
     assert res["sift"]["n_pairs"] == 6 and res["sift"]["maa_rot"] > 0.3
+
+
+def test_build_passes_camera_model_and_overwrite_to_the_reconstruction(tmp_path):
+    images, fake = _fake_survey(tmp_path)
+    seen = []
+
+    def recording(image_dir, output_dir, **kwargs):
+        seen.append(kwargs)
+        return fake(image_dir, output_dir, **kwargs)
+
+    opts = bev.BuildOptions(min_dist=10, max_dist=30, bin_deg=30, pairs_per_bin=1,
+                            min_covisible=20, camera_model="SIMPLE_RADIAL")
+    bev.build(images, tmp_path / "bev", opts, reconstruct=recording, plot=False)
+    bev.build(images, tmp_path / "bev", bev.BuildOptions(min_dist=10, max_dist=30, bin_deg=30,
+              pairs_per_bin=1, min_covisible=20), reconstruct=recording, plot=False,
+              overwrite_sfm=True)
+    assert [(k["camera_model"], k["overwrite"]) for k in seen] == \
+        [("SIMPLE_RADIAL", False), ("OPENCV", True)]
+    assert json.loads((tmp_path / "bev" / "bev.json").read_text())["meta"]["options"][
+        "camera_model"] == "OPENCV"

@@ -561,12 +561,13 @@ def _points_of(rec: pycolmap.Reconstruction, view: View) -> np.ndarray:
 
 def build(image_dir: str | Path, output: str | Path, options: BuildOptions | None = None,
           sfm_dir: str | Path | None = None, reconstruct: Callable[..., Any] | None = None,
-          plot: bool = True) -> dict[str, Any]:
+          plot: bool = True, overwrite_sfm: bool = False) -> dict[str, Any]:
     """Build a DiverseBEV set from a GPS-tagged survey; returns the bev.json content.
 
     ``sfm_dir`` (default ``OUTPUT/sfm``) is where the reconstruction is made or resumed; pass an
-    existing one to share it between builds. ``reconstruct`` replaces
-    ``drkf_sfm.sfm.reconstruct.main`` (tests).
+    existing one to share it between builds; ``overwrite_sfm`` redoes it from scratch (as
+    ``reconstruct --overwrite``). ``reconstruct`` replaces ``drkf_sfm.sfm.reconstruct.main``
+    (tests).
     """
     o = options or BuildOptions()
     num_bins(o.bin_deg)  # validates
@@ -585,7 +586,7 @@ def build(image_dir: str | Path, output: str | Path, options: BuildOptions | Non
     rec = reconstruct(image_dir, sfm_dir, features=o.gt_features, pairs="gps",
                       num_neighbors=o.num_neighbors, max_keypoints=o.max_keypoints,
                       resize_max=o.resize_max, device=o.device, use_priors=True,
-                      camera_model=o.camera_model)
+                      camera_model=o.camera_model, overwrite=overwrite_sfm)
     if rec is None:
         raise UserError(f"the reconstruction in {sfm_dir} failed; see its report.json")
     geo = _sfm_georegistration(sfm_dir)

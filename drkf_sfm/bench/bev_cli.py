@@ -40,6 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--camera-model", choices=CAMERA_MODELS, default=DEFAULT_CAMERA_MODEL,
                    help="camera model of the reconstruction (default %(default)s)")
     p.add_argument("--device", default="auto", help="device for learned features")
+    p.add_argument("--overwrite", action="store_true",
+                   help="redo the reconstruction in --sfm-dir from scratch (e.g. after an upgrade)")
     p.set_defaults(func=_build)
 
     p = subparsers.add_parser(
@@ -72,7 +74,7 @@ def _build(args: argparse.Namespace) -> int:
                         synthetic_roll=args.synthetic_roll, min_covisible=args.min_covisible,
                         max_keypoints=args.max_keypoints, resize_max=args.resize_max,
                         camera_model=args.camera_model, device=args.device)
-    data = build(args.images, args.output, opts, sfm_dir=args.sfm_dir)
+    data = build(args.images, args.output, opts, sfm_dir=args.sfm_dir, overwrite_sfm=args.overwrite)
     m = data["meta"]
     print(counts_table(m))
     print(f"{m['num_pairs']} pairs ({m['num_synthetic_pairs']} synthetic) from "
