@@ -1,5 +1,6 @@
-"""Shared test paths: the read-only ../shared folder beside the repository."""
+"""Shared test paths (the read-only ../shared folder beside the repository) and helpers."""
 
+import importlib.util
 import struct
 from pathlib import Path
 
@@ -7,6 +8,14 @@ _REPO = Path(__file__).resolve().parents[1]
 SHARED = next((p / "shared" for p in _REPO.parents if (p / "shared" / "datasets").is_dir()),
               _REPO.parent / "shared")
 CALITERRA = SHARED / "datasets" / "caliterra" / "images"
+
+
+def load_pipeline(name: str):
+    """Import ``pipelines/NAME.py`` (a script folder, not a package) as a module."""
+    spec = importlib.util.spec_from_file_location(name, _REPO / "pipelines" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def exif_segment(jpeg: bytes) -> bytes:

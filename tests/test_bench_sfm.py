@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import time
 from pathlib import Path
@@ -12,20 +11,12 @@ import pytest
 
 from drkf_sfm.sfm import exif, georef
 
-ROOT = Path(__file__).resolve().parents[1]
-from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
+from conftest import CALITERRA, load_pipeline  # noqa: E402  (../shared beside the repository)
 # two neighbouring strips flown in opposite directions, 2 images each (not collinear)
 SUBSET = ["IMG_9390.jpg", "IMG_9391.jpg", "IMG_9396.jpg", "IMG_9397.jpg"]
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("bench_sfm", ROOT / "pipelines" / "bench_sfm.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-bench = _load()
+bench = load_pipeline("bench_sfm")
 
 
 def _lawnmower(lag: float = 3.0) -> tuple[dict, dict]:

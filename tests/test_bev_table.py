@@ -2,23 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_pipeline
 
-
-def _load():
-    spec = importlib.util.spec_from_file_location("bev_table", ROOT / "pipelines" / "bev_table.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-bt = _load()
+bt = load_pipeline("bev_table")
 
 
 def _rec(rot, err, synthetic=False):

@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pycolmap
 
-ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("camera_model_ba", ROOT / "pipelines" / "camera_model_ba.py")
-cmb = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(cmb)
+from conftest import load_pipeline
+
+cmb = load_pipeline("camera_model_ba")
 
 
 def test_convert_carries_focal_principal_point_and_k1():
