@@ -1,13 +1,15 @@
 """README tables from ``bev-eval`` results: mAA overall, by source and by rotation range.
 
-    python pipelines/bev_table.py RESULTS [RESULTS ...] [--methods drkf,base,sift]
+    python pipelines/bev_table.py RESULTS [RESULTS ...] [--methods drkf,base,sift] [--ranges]
     python pipelines/bev_table.py --paired CACHE/METHOD_A CACHE/METHOD_B
 
 The first form reads ``RESULTS/pairs-METHOD.json`` (per-pair records written by bev-eval) of
 every folder (later folders add methods, never replace one) and prints one markdown row per
 method: pairs, mAA rot / trans / both, mAA both on real and synthetic pairs, on real pairs
 within 20 degrees of 0 or 180 (what a lawn-mower flight gives) and on the other real pairs,
-mean match precision, matches and RANSAC inliers.
+mean match precision, matches and RANSAC inliers. ``--ranges`` prints instead mAA both by how far
+each pair is turned from upright (0-30, 30-60, 60-120, 120-180 degrees either way, real and
+synthetic together): where a rotation-sensitive method stops working.
 
 ``--paired`` compares two methods on the pairs both have scored (two ``bev-eval`` cache folders
 of the same build, e.g. two weights of one extractor): how many pairs only one of them gets
@@ -28,6 +30,7 @@ from drkf_sfm.bench.pose import pose_maa
 
 NEAR_AXIS_DEG = 20.0  # "near 0 or 180 degrees": what strips flown both ways produce
 PAIRED_THRESHOLD = 5.0  # degrees and metres
+RANGES_DEG = (0.0, 30.0, 60.0, 120.0, 180.0)  # edges of |rotation| from upright, either way
 
 
 def _err(v) -> float:
@@ -45,6 +48,29 @@ def near_axis(rotation_deg: float) -> bool:
     """Within ``NEAR_AXIS_DEG`` of 0 or 180 degrees."""
     d = rotation_deg % 180.0
     return min(d, 180.0 - d) <= NEAR_AXIS_DEG
+
+
+def turn_deg(rotation_deg: float) -> float:
+    """How far a pair is turned from upright, either way: in [0, 180]."""
+    d = rotation_deg % 360.0
+    return min(d, 360.0 - d)
+
+
+def ranges_row(method: str, records: list[dict]) -> str:
+    """mAA both (and pair count) of ``records`` per ``RANGES_DEG`` range of ``turn_deg``."""
+    cells = []
+    for i, (lo, hi) in enumerate(zip(RANGES_DEG[:-1], RANGES_DEG[1:])):
+        rs = [r for r in records if (lo < turn_deg(r["rotation_deg"]) or i == 0)
+              and turn_deg(r["rotation_deg"]) <= hi]
+        v = _maa_both(rs)
+        cells.append("-" if v is None else f"{v:.3f} ({len(rs)})")
+    return f"| {method} | " + " | ".join(cells) + " |"
+
+
+def ranges_header() -> str:
+    spans = [f"{lo:g}-{hi:g} deg" for lo, hi in zip(RANGES_DEG[:-1], RANGES_DEG[1:])]
+    return ("| method | " + " | ".join(f"both: {s}" for s in spans) + " |\n"
+            + "|---" * (len(spans) + 1) + "|")
 
 
 def row(method: str, records: list[dict]) -> str:
@@ -72,8 +98,9 @@ HEADER = ("| method | pairs | mAA rot | mAA trans | mAA both | both: real | both
           "match precision | matches / inliers |\n|---|---|---|---|---|---|---|---|---|---|---|")
 
 
-def table(folders: list[Path], methods: list[str] | None = None) -> str:
-    """The markdown table of every method found in ``folders`` (first folder wins)."""
+def table(folders: list[Path], methods: list[str] | None = None, ranges: bool = False) -> str:
+    """The markdown table of every method found in ``folders`` (first folder wins); with
+    ``ranges``, the table by rotation range instead."""
     found: dict[str, list[dict]] = {}
     for folder in folders:
         for path in sorted(folder.glob("pairs-*.json")):
@@ -84,6 +111,8 @@ def table(folders: list[Path], methods: list[str] | None = None) -> str:
     missing = [n for n in names if n not in found]
     if missing:
         raise SystemExit(f"bev_table: error: no pairs-{missing[0]}.json in {', '.join(map(str, folders))}")
+    if ranges:
+        return "\n".join([ranges_header()] + [ranges_row(n, found[n]) for n in names])
     return "\n".join([HEADER] + [row(n, found[n]) for n in names])
 
 
@@ -116,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("results", nargs="*", type=Path, help="bev-eval output folders")
     p.add_argument("--methods", default=None, help="comma-separated, in this order")
+    p.add_argument("--ranges", action="store_true",
+                   help="mAA both by rotation from upright (0-30, 30-60, 60-120, 120-180 deg)")
     p.add_argument("--paired", nargs=2, type=Path, metavar=("CACHE_A", "CACHE_B"),
                    help="compare two cache folders of bev-eval on their common pairs")
     args = p.parse_args(argv)
@@ -125,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.results:
         p.error("give at least one results folder (or --paired)")
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
-    print(table(args.results, methods))
+    print(table(args.results, methods, args.ranges))
     return 0
 
 

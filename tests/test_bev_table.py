@@ -36,6 +36,19 @@ def test_table_splits_by_source_and_range(tmp_path):
         bt.table([tmp_path], ["other"])
 
 
+def test_turn_and_ranges_table(tmp_path):
+    assert (bt.turn_deg(350.0), bt.turn_deg(190.0), bt.turn_deg(0.0)) == (10.0, 170.0, 0.0)
+    # 0 and 330 are upright (perfect), 45 half right, 90 failed, 200 (turned 160) perfect
+    recs = [_rec(0.0, 0.0), _rec(330.0, 0.0), _rec(45.0, 5.5), _rec(90.0, None),
+            _rec(200.0, 0.0, synthetic=True)]
+    (tmp_path / "pairs-m.json").write_text(json.dumps(recs))
+    out = bt.table([tmp_path], ranges=True).splitlines()
+    assert out[0].startswith("| method | both: 0-30 deg | both: 30-60 deg")
+    cells = [c.strip() for c in out[-1].strip("|").split("|")]
+    assert cells == ["m", "1.000 (2)", "0.500 (1)", "0.000 (1)", "1.000 (1)"]
+    assert bt.main([str(tmp_path), "--ranges"]) == 0
+
+
 def test_paired_counts(tmp_path):
     def write(name, errs):
         d = tmp_path / name
