@@ -489,6 +489,31 @@ def test_evaluation_resumes_from_pair_cache(tmp_path, monkeypatch):
     assert len(bev.PairCache(cache_file.parent, {}).records) == first["n_pairs"]
 
 
+
+def test_concurrent_evaluations_into_one_folder_keep_both(tmp_path, monkeypatch):
+    """A method that another bev-eval wrote into results.json meanwhile is not overwritten."""
+    images, fake = _fake_survey(tmp_path)
+    opts = bev.BuildOptions(min_dist=10, max_dist=30, bin_deg=30, pairs_per_bin=1, seed=0,
+                            min_covisible=20)
+    bev.build(images, tmp_path / "bev", opts, reconstruct=fake, plot=False)
+    kw = dict(max_keypoints=512, matcher=_matcher(), progress=False, plot=False,
+              cache_dir=tmp_path / "cache", max_pairs=2)
+    results_file = tmp_path / "res" / "results.json"
+    digest = bev.hashlib.sha1((tmp_path / "bev" / "bev.json").read_bytes()).hexdigest()[:12]
+    summarize = bev.summarize
+
+    def other_run_finishes_meanwhile(*a, **k):
+        done = json.loads(results_file.read_text()) if results_file.is_file() else {}
+        done["other"] = {**done.get("sift", {}), "bev_sha1": digest}
+        results_file.write_text(json.dumps(done))
+        return summarize(*a, **k)
+
+    monkeypatch.setattr(bev, "summarize", other_run_finishes_meanwhile)
+    bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res", **kw)
+    saved = json.loads(results_file.read_text())
+    assert set(saved) == {"sift", "other"}
+    assert not list((tmp_path / "res").glob("*.tmp"))
+
 def test_feature_cache_keys_on_picture_content(tmp_path):
     calls = []
 

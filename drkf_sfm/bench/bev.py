@@ -56,6 +56,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -788,6 +789,18 @@ class PairCache:
             f.write(json.dumps({"key": key, "record": record}) + "\n")
 
 
+def _read_results(path: Path, bev_digest: str, announce: bool = False) -> dict[str, Any]:
+    """The methods of ``path`` that were scored on the bev.json whose digest is ``bev_digest``."""
+    try:
+        results: dict[str, Any] = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    stale = [m for m, e in results.items() if e.get("bev_sha1") != bev_digest]
+    if stale and announce:
+        print(f"dropping results of {', '.join(stale)} from {path}: made on another bev.json")
+    return {m: e for m, e in results.items() if m not in stale}
+
+
 def _finite(x: float) -> float | None:
     return None if not np.isfinite(x) else round(float(x), 6)
 
@@ -979,15 +992,7 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
     resolved, skipped = resolve_methods(methods, max_keypoints, device)
     bev_digest = hashlib.sha1((root / BEV_JSON).read_bytes()).hexdigest()[:12]
     results_path = output / RESULTS_JSON
-    try:
-        results: dict[str, Any] = json.loads(results_path.read_text())
-    except (OSError, ValueError):
-        results = {}
-    # earlier methods are kept only when they were scored on this very bev.json
-    stale = [m for m, e in results.items() if e.get("bev_sha1") != bev_digest]
-    if stale:
-        print(f"dropping results of {', '.join(stale)} from {results_path}: made on another bev.json")
-        results = {m: e for m, e in results.items() if m not in stale}
+    results = _read_results(results_path, bev_digest, announce=True)
     pictures = set(picture_pairs(pairs, num_pictures))
     sizes: dict[str, tuple[int, int]] = {}
     cache_root = Path(cache_dir) if cache_dir is not None else output / "cache"
@@ -1052,10 +1057,12 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
             "settings": {**settings, "max_pairs": max_pairs},
             "pairs_reused_from_cache": reused,
         })
-        results[name] = entry
         (output / f"pairs-{_safe(name)}.json").write_text(json.dumps(records, indent=0))
-        # after every method, so a long run that is stopped keeps what it finished
-        tmp = results_path.with_name(results_path.name + ".tmp")
+        # after every method, so a long run that is stopped keeps what it finished; read again
+        # first, so another bev-eval writing into the same folder meanwhile keeps its methods
+        results = _read_results(results_path, bev_digest)
+        results[name] = entry
+        tmp = results_path.with_name(f"{results_path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(results, indent=1))
         tmp.replace(results_path)
     if skipped:
