@@ -514,6 +514,7 @@ def test_concurrent_evaluations_into_one_folder_keep_both(tmp_path, monkeypatch)
     assert set(saved) == {"sift", "other"}
     assert not list((tmp_path / "res").glob("*.tmp"))
 
+
 def test_feature_cache_keys_on_picture_content(tmp_path):
     calls = []
 
@@ -528,6 +529,7 @@ def test_feature_cache_keys_on_picture_content(tmp_path):
         bev.FeatureCache(extractor, tmp_path / "cache", root)("a", "a.png")
         bev.FeatureCache(extractor, tmp_path / "cache", root)("a", "a.png")  # from disk
     assert calls == [10.0, 200.0]
+    assert not list((tmp_path / "cache").glob("*.tmp*"))  # written atomically
 
 
 def test_cli_registers_commands(tmp_path):

@@ -743,7 +743,8 @@ class FeatureCache:
             kp = np.asarray(out["keypoints"], np.float32).reshape(-1, 2)
             desc = np.asarray(out["descriptors"], np.float32).reshape(len(kp), -1)
             feats = {"keypoints": kp, "descriptors": desc}
-            tmp = path.with_name(path.name + ".tmp.npz")
+            # a name of its own: two runs of one method may extract the same picture at once
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
             np.savez(tmp, **feats)
             tmp.replace(path)
         if len(self.memory) >= self.keep:  # image0s recur in runs of pairs; keep a few
