@@ -464,12 +464,17 @@ def test_build_and_evaluate_rendered_survey(tmp_path):
         assert missing[0] not in res2 and "sift" in res2
 
 
-def test_evaluation_resumes_from_pair_cache(tmp_path, monkeypatch):
-    """A second run (other output folder, shared cache) scores no pair again and agrees."""
+def _build_one_per_bin(tmp_path: Path) -> None:
+    """``tmp_path/bev`` from the rendered survey, one pair per 30-degree bin, no figures."""
     images, fake = _fake_survey(tmp_path)
     opts = bev.BuildOptions(min_dist=10, max_dist=30, bin_deg=30, pairs_per_bin=1, seed=0,
                             min_covisible=20)
     bev.build(images, tmp_path / "bev", opts, reconstruct=fake, plot=False)
+
+
+def test_evaluation_resumes_from_pair_cache(tmp_path, monkeypatch):
+    """A second run (other output folder, shared cache) scores no pair again and agrees."""
+    _build_one_per_bin(tmp_path)
     kw = dict(max_keypoints=512, matcher=_matcher(), progress=False, plot=False,
               cache_dir=tmp_path / "cache")
     first = bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res1", **kw)["sift"]
@@ -489,13 +494,9 @@ def test_evaluation_resumes_from_pair_cache(tmp_path, monkeypatch):
     assert len(bev.PairCache(cache_file.parent, {}).records) == first["n_pairs"]
 
 
-
 def test_concurrent_evaluations_into_one_folder_keep_both(tmp_path, monkeypatch):
     """A method that another bev-eval wrote into results.json meanwhile is not overwritten."""
-    images, fake = _fake_survey(tmp_path)
-    opts = bev.BuildOptions(min_dist=10, max_dist=30, bin_deg=30, pairs_per_bin=1, seed=0,
-                            min_covisible=20)
-    bev.build(images, tmp_path / "bev", opts, reconstruct=fake, plot=False)
+    _build_one_per_bin(tmp_path)
     kw = dict(max_keypoints=512, matcher=_matcher(), progress=False, plot=False,
               cache_dir=tmp_path / "cache", max_pairs=2)
     results_file = tmp_path / "res" / "results.json"
