@@ -58,10 +58,10 @@ def turn_deg(rotation_deg: float) -> float:
 
 def ranges_row(method: str, records: list[dict]) -> str:
     """mAA both (and pair count) of ``records`` per ``RANGES_DEG`` range of ``turn_deg``."""
+    turns = [turn_deg(r["rotation_deg"]) for r in records]
     cells = []
     for i, (lo, hi) in enumerate(zip(RANGES_DEG[:-1], RANGES_DEG[1:])):
-        rs = [r for r in records if (lo < turn_deg(r["rotation_deg"]) or i == 0)
-              and turn_deg(r["rotation_deg"]) <= hi]
+        rs = [r for r, t in zip(records, turns) if (lo < t or i == 0) and t <= hi]
         v = _maa_both(rs)
         cells.append("-" if v is None else f"{v:.3f} ({len(rs)})")
     return f"| {method} | " + " | ".join(cells) + " |"
