@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import platform
 import re
 import time
@@ -209,7 +210,8 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
                 times.append(time.perf_counter() - t0)
                 if path is not None:
                     path.parent.mkdir(parents=True, exist_ok=True)
-                    tmp = path.with_name(path.name + ".tmp.npz")
+                    # a name of its own: runs sharing --cache-dir may extract one view at once
+                    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
                     np.savez(tmp, seconds=times[-1], **f)
                     tmp.replace(path)
             if uses[key] > 1:
