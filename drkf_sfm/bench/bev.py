@@ -56,7 +56,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -67,6 +66,8 @@ import cv2
 import numpy as np
 import pycolmap
 
+from .. import atomic
+from ..atomic import atomic_path
 from ..errors import UserError
 from ..sfm.database import DEFAULT_CAMERA_MODEL
 from . import pose
@@ -181,9 +182,8 @@ def sparse_depth(K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height
 def save_depth(path: Path, depth: np.ndarray) -> None:
     """Write a depth map as compressed .npz (key ``depth``), atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, depth=np.asarray(depth, np.float32))
-    tmp.replace(path)
+    with atomic_path(path, ".npz") as tmp:
+        np.savez_compressed(tmp, depth=np.asarray(depth, np.float32))
 
 
 def load_depth(path: str | Path) -> np.ndarray:
@@ -442,11 +442,7 @@ def validate_bev(data: Mapping[str, Any]) -> None:
 def write_bev(path: str | Path, data: Mapping[str, Any]) -> Path:
     """Validate and write bev.json atomically."""
     validate_bev(data)
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    tmp.replace(path)
-    return path
+    return atomic.write_json(path, data)
 
 
 def load_bev(path: str | Path) -> dict[str, Any]:
@@ -743,10 +739,10 @@ class FeatureCache:
             kp = np.asarray(out["keypoints"], np.float32).reshape(-1, 2)
             desc = np.asarray(out["descriptors"], np.float32).reshape(len(kp), -1)
             feats = {"keypoints": kp, "descriptors": desc}
-            # a name of its own: two runs of one method may extract the same picture at once
-            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
-            np.savez(tmp, **feats)
-            tmp.replace(path)
+            # two runs of one method may extract the same picture at once: atomic_path's temp
+            # name is per process
+            with atomic_path(path, ".npz") as tmp:
+                np.savez(tmp, **feats)
         if len(self.memory) >= self.keep:  # image0s recur in runs of pairs; keep a few
             self.memory.pop(next(iter(self.memory)))
         self.memory[name] = feats
@@ -1058,16 +1054,14 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
             "settings": {**settings, "max_pairs": max_pairs},
             "pairs_reused_from_cache": reused,
         })
-        (output / f"pairs-{_safe(name)}.json").write_text(json.dumps(records, indent=0))
+        atomic.write_json(output / f"pairs-{_safe(name)}.json", records, indent=0)
         # after every method, so a long run that is stopped keeps what it finished; read again
         # first, so another bev-eval writing into the same folder meanwhile keeps its methods
         results = _read_results(results_path, bev_digest)
         results[name] = entry
-        tmp = results_path.with_name(f"{results_path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(results, indent=1))
-        tmp.replace(results_path)
+        atomic.write_json(results_path, results)
     if skipped:
-        (output / "skipped.json").write_text(json.dumps(skipped, indent=1))
+        atomic.write_json(output / "skipped.json", skipped)
     if plot and results:
         plot_curves(results, output / "curves.png")
     return results

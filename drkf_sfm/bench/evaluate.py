@@ -9,9 +9,7 @@ matcher (``drkf_sfm.matching.match.mutual_nn``), so differences come from the fe
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
-import os
 import platform
 import re
 import time
@@ -23,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..atomic import atomic_path, write_json
 from ..errors import UserError
 from .homography import SPLITS, AerialConfig, Sequence, load_split, parse_dataset
 from .metrics import THRESHOLDS, MMAAccumulator, PairResult, match_errors, pair_accuracy
@@ -160,7 +159,7 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
         sequences, manifest = load_split(dataset_spec, split, cache_dir, seed, max_images, cfg)
         if kind == "hpatches" and split == "rotated":
             mpath = output / "rotated_manifest.json"
-            mpath.write_text(json.dumps(manifest, indent=1))
+            write_json(mpath, manifest)
         else:
             mpath = Path(manifest["cache_dir"]) / "manifest.json" if kind == "aerial" else None
         datasets[split] = sequences
@@ -210,10 +209,10 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
                 times.append(time.perf_counter() - t0)
                 if path is not None:
                     path.parent.mkdir(parents=True, exist_ok=True)
-                    # a name of its own: runs sharing --cache-dir may extract one view at once
-                    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
-                    np.savez(tmp, seconds=times[-1], **f)
-                    tmp.replace(path)
+                    # runs sharing --cache-dir may extract one view at once: atomic_path's
+                    # temp name is per process
+                    with atomic_path(path, ".npz") as tmp:
+                        np.savez(tmp, seconds=times[-1], **f)
             if uses[key] > 1:
                 cache[key] = f
             return f
@@ -246,20 +245,15 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
                 entry["groups"] = groups
             split_info[split]["methods"][name] = entry
             safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(name).stem if name.endswith(".pt") else name)
-            (output / f"pairs-{split}-{safe}.json").write_text(json.dumps([p.to_dict() for p in acc.pairs]))
+            write_json(output / f"pairs-{split}-{safe}.json", [p.to_dict() for p in acc.pairs], indent=None)
         bar.close()
         # written after every method, so a long run that is stopped keeps what it finished
-        _write_json(output / "results.json", results)
+        write_json(output / "results.json", results)
     if plot:
         from .plots import plot_mma
         plot_mma(results, output / "mma.png")
     return results
 
-
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    tmp.replace(path)
 
 
 def markdown_table(results: dict, at: Seq[int] = (1, 3, 5, 10)) -> str:

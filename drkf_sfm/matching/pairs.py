@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import re
 import shlex
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import write_text
 from ..errors import UserError
 from ..features.h5io import check_output_path
 from ..features.images import list_images
@@ -163,11 +163,7 @@ def write_pairs(pairs: list[Pair], path: Path, quote_special: bool = False) -> P
             if not quote_special and _NEEDS_QUOTES.search(name):
                 raise UserError(f"image name {name!r} contains whitespace or quotes; hloc pairs "
                                 "files cannot hold it")
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.writelines(f"{_quote(a)} {_quote(b)}\n" for a, b in pairs)
-    os.replace(tmp, path)
-    return path
+    return write_text(path, "".join(f"{_quote(a)} {_quote(b)}\n" for a, b in pairs))
 
 
 def _split(line: str) -> list[str]:

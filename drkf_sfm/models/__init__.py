@@ -6,6 +6,7 @@ from pathlib import Path
 
 import torch
 
+from ..atomic import atomic_path
 from .mofa import MOFA
 from .network import CELL, DRKFNet, NetConfig
 from .rkf import RKFConv2d, deploy_rkf, set_explicit
@@ -33,10 +34,9 @@ def save_model(model: DRKFNet, path: str | Path, meta: dict | None = None) -> Pa
     """Write ``{config, state_dict, meta}`` as a weights file that ``load_model`` reads."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"config": model.cfg.to_dict(), "state_dict": model.state_dict(),
-                "meta": meta or {}}, tmp)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        torch.save({"config": model.cfg.to_dict(), "state_dict": model.state_dict(),
+                    "meta": meta or {}}, tmp)
     return path
 
 

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import logging
-import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pycolmap
 
+from .. import atomic
 from .georef import GeoResult
 
 logger = logging.getLogger(__name__)
@@ -68,11 +67,7 @@ def _plain(o: Any) -> Any:
 
 def write_json(path: str | Path, data: Mapping[str, Any]) -> Path:
     """Write JSON atomically (temp file + rename)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_plain) + "\n")
-    os.replace(tmp, path)
-    return path
+    return atomic.write_json(path, data, indent=2, default=_plain)
 
 
 def plot_overview(rec: pycolmap.Reconstruction | None, geo: GeoResult | None,

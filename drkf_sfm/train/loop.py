@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from ..atomic import atomic_path
 from ..models import MOFA, RKFConv2d, build_model, load_model, save_model
 from .data import HomographyPairs, batch, default_train_dirs, load_images
 from .losses import descriptor_loss, detector_bce, detector_losses, distillation_loss, localization_loss
@@ -167,9 +168,8 @@ class Trainer:
 
 
 def _save_checkpoint(trainer: Trainer, path: Path) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(trainer.state(), tmp)
-    tmp.replace(path)  # a kill mid-write never leaves a truncated checkpoint
+    with atomic_path(path) as tmp:
+        torch.save(trainer.state(), tmp)
 
 
 def plot_losses(log_path: Path, png_path: Path) -> None:
