@@ -66,8 +66,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from .. import atomic
-from ..atomic import atomic_path
+from ..atomic import atomic_path, write_json
 from ..errors import UserError
 from ..sfm.database import DEFAULT_CAMERA_MODEL
 from . import pose
@@ -442,7 +441,7 @@ def validate_bev(data: Mapping[str, Any]) -> None:
 def write_bev(path: str | Path, data: Mapping[str, Any]) -> Path:
     """Validate and write bev.json atomically."""
     validate_bev(data)
-    return atomic.write_json(path, data)
+    return write_json(path, data)
 
 
 def load_bev(path: str | Path) -> dict[str, Any]:
@@ -1054,14 +1053,14 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
             "settings": {**settings, "max_pairs": max_pairs},
             "pairs_reused_from_cache": reused,
         })
-        atomic.write_json(output / f"pairs-{_safe(name)}.json", records, indent=0)
+        write_json(output / f"pairs-{_safe(name)}.json", records, indent=0)
         # after every method, so a long run that is stopped keeps what it finished; read again
         # first, so another bev-eval writing into the same folder meanwhile keeps its methods
         results = _read_results(results_path, bev_digest)
         results[name] = entry
-        atomic.write_json(results_path, results)
+        write_json(results_path, results)
     if skipped:
-        atomic.write_json(output / "skipped.json", skipped)
+        write_json(output / "skipped.json", skipped)
     if plot and results:
         plot_curves(results, output / "curves.png")
     return results

@@ -255,7 +255,6 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
     return results
 
 
-
 def markdown_table(results: dict, at: Seq[int] = (1, 3, 5, 10)) -> str:
     """A markdown table of MMA@``at`` per split and method, with mean keypoints and matches."""
     splits = list(results["splits"])
