@@ -98,14 +98,29 @@ def test_network_deploy_is_exact(fusion, size):
     torch.testing.assert_close(b["scores"], a["scores"], atol=1e-4, rtol=0)
 
 
-def test_network_equivariance_rkf_sum():
-    model = randomize_bn(build_model("rkf", fusion="sum")).eval()
+@pytest.mark.parametrize("desc_stride", [8, 4])
+def test_network_equivariance_rkf_sum(desc_stride):
+    model = randomize_bn(build_model("rkf", fusion="sum", desc_stride=desc_stride)).eval()
     x = torch.rand(1, 1, 64, 96)
     with torch.no_grad():
         ref = model.dense(x)["descriptors"]
         for k in range(1, 4):
             out = model.dense(rot(x, k))["descriptors"]
             torch.testing.assert_close(out, rot(ref, k), atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("fusion", ["sum", "learned"])
+def test_stride4_descriptor_head_deploys_exactly(fusion):
+    model = randomize_bn(build_model("rkf", fusion=fusion, desc_stride=4)).eval()
+    deployed = model.deploy().eval()
+    assert set(deployed.state_dict()) == set(build_model("base", desc_stride=4).state_dict())
+    x = torch.rand(1, 1, 61, 90)
+    with torch.no_grad():
+        a, b = model.dense(x), deployed.dense(x)
+    assert a["descriptors"].shape == (1, 128, 16, 24)  # padded to 64 x 96, stride 4
+    torch.testing.assert_close(b["descriptors"], a["descriptors"], atol=1e-4, rtol=0)
+    kp = deployed.extract(x, max_keypoints=50)
+    assert kp["descriptors"].shape == (len(kp["keypoints"]), 128)
 
 
 def test_base_network_is_not_equivariant():

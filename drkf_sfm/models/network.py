@@ -44,6 +44,10 @@ class NetConfig:
     # (upright / rotated) to 0.342 / 0.296 (README, "Training"; the current model card,
     # re-validated with the same weights, reads 0.345 / 0.294).
     fine_detector: bool = True
+    # Stride of the descriptor map: 8 (one per cell) or 4, where a light top-down head adds the
+    # 1/4 features to the upsampled 1/8 ones, so descriptors of keypoints a few pixels apart can
+    # differ (a 1/8 map interpolated bilinearly cannot tell them apart).
+    desc_stride: int = 8
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -76,6 +80,10 @@ class DRKFNet(nn.Module):
 
     cell = CELL
 
+    @property
+    def desc_stride(self) -> int:
+        return self.cfg.desc_stride
+
     def __init__(self, cfg: NetConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or NetConfig()
@@ -89,8 +97,16 @@ class DRKFNet(nn.Module):
                 layers.append(ConvBlock(cfg, cin, ch, k=3))
                 cin = ch
         self.encoder = nn.Sequential(*layers)
+        if cfg.desc_stride not in (4, 8):
+            raise ValueError(f"desc_stride must be 4 or 8, not {cfg.desc_stride}")
+        # index of the first layer after the 1/4 stage, where the stride-4 head taps in
+        self._quarter = cfg.stages[0][1] + sum(1 + n for _, n in cfg.stages[1:3])
         # 1x1 heads: a rotated 1x1 kernel is itself, so these stay plain convolutions.
         self.descriptor = nn.Conv2d(cin, cfg.desc_dim, 1)
+        if cfg.desc_stride == 4:
+            self.desc_lateral = nn.Conv2d(cfg.stages[2][0], cfg.desc_dim, 1, bias=False)
+            self.desc_bn = nn.BatchNorm2d(cfg.desc_dim)
+            self.desc_out = nn.Conv2d(cfg.desc_dim, cfg.desc_dim, 1)
         self.detector = nn.Conv2d(cin, CELL * CELL, 1)
         if cfg.fine_detector:
             c1 = cfg.stages[0][0]
@@ -102,7 +118,8 @@ class DRKFNet(nn.Module):
     def dense(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         """Dense maps of a (B, 1, H, W) image in [0, 1].
 
-        Returns ``descriptors`` (B, D, ceil(H/8), ceil(W/8)) L2-normalised, ``scores``
+        Returns ``descriptors`` (B, D, ceil(H/8) * 8 / s, ...) L2-normalised with s the
+        descriptor stride (``cfg.desc_stride``), ``scores``
         (B, 1, H, W) in [0, 1] and their ``logits``.
         """
         if image.dim() != 4 or image.shape[1] != 1:
@@ -113,8 +130,13 @@ class DRKFNet(nn.Module):
         ph, pw = (-h) % CELL, (-w) % CELL
         x = F.pad(image, (0, pw, 0, ph), mode="replicate") if ph or pw else image
         full = self.encoder[0](x)  # the first block runs at full resolution
-        feat = self.encoder[1:](full)
-        desc = F.normalize(self.descriptor(feat), dim=1)
+        quarter = self.encoder[1:self._quarter](full)
+        feat = self.encoder[self._quarter:](quarter)
+        desc = self.descriptor(feat)
+        if self.cfg.desc_stride == 4:
+            up = F.interpolate(desc, scale_factor=2, mode="bilinear", align_corners=False)
+            desc = self.desc_out(F.relu(self.desc_bn(up + self.desc_lateral(quarter))))
+        desc = F.normalize(desc, dim=1)
         logits = F.pixel_shuffle(self.detector(feat), CELL)
         if self.cfg.fine_detector:
             logits = logits + self.fine(full)
@@ -140,4 +162,5 @@ def extract_keypoints_from(model: nn.Module, image: torch.Tensor, max_keypoints:
                            **kwargs) -> dict[str, torch.Tensor]:
     """Shared ``extract`` for anything with a ``dense`` method (the network, MOFA)."""
     maps = model.dense(image)
-    return extract_keypoints(maps["scores"], maps["descriptors"], max_keypoints, cell=CELL, **kwargs)[0]
+    return extract_keypoints(maps["scores"], maps["descriptors"], max_keypoints,
+                             cell=model.desc_stride, **kwargs)[0]

@@ -19,6 +19,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--images", type=Path, nargs="*", default=[],
                    help="training image folders (default: ../shared/datasets/{seneca,lewis}/images)")
     p.add_argument("--teacher", default="", help="trained base weights; MOFA of it is the teacher")
+    p.add_argument("--teacher-targets", type=Path, default=None,
+                   help="stored peer-teacher targets (peer stages; pipelines/teacher_targets.py)")
+    p.add_argument("--desc-stride", type=int, choices=[4, 8], default=d.desc_stride,
+                   help="stride of the descriptor map (default 8)")
     p.add_argument("--init", default="", help="start from these trained weights (students: the base)")
     p.add_argument("--fine-detector", action=argparse.BooleanOptionalAction, default=d.fine_detector,
                    help="the full-resolution detector branch (default on)")
@@ -38,11 +42,15 @@ def run(args: argparse.Namespace) -> int:
     values = {k: v for k, v in vars(args).items() if k in names}
     values["output"] = str(args.output)
     values["images"] = [str(p) for p in args.images]
+    values["teacher_targets"] = str(args.teacher_targets) if args.teacher_targets else ""
     for d in args.images:
         if not d.is_dir():
             raise UserError(f"training image folder {d} does not exist")
-    if STAGES[args.stage][1] and not args.teacher:
+    if STAGES[args.stage][1] == "mofa" and not args.teacher:
         raise UserError(f"stage {args.stage} is distilled: pass --teacher BASE_WEIGHTS.pt")
+    if STAGES[args.stage][1] == "peer" and not (args.teacher_targets and args.teacher_targets.is_dir()):
+        raise UserError(f"stage {args.stage} needs --teacher-targets DIR "
+                        "(made by pipelines/teacher_targets.py)")
     if args.init and not Path(args.init).exists():
         raise UserError(f"init weights {args.init} not found")
     if args.teacher and not Path(args.teacher).exists():

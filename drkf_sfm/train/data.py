@@ -65,7 +65,7 @@ def load_images(dirs: list[Path], max_side: int = 1200, holdout_every: int = 10,
     return out
 
 
-def _photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     x = img.astype(np.float32) / 255.0
     x = x * rng.uniform(0.6, 1.4) + rng.uniform(-0.2, 0.2)  # contrast, brightness
     x = np.clip(x, 0, 1) ** rng.uniform(0.7, 1.4)  # gamma
@@ -121,10 +121,12 @@ class HomographyPairs(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return self.length
 
-    def __getitem__(self, index: int):
+    def geometry(self, index: int) -> tuple[np.random.Generator, int, np.ndarray, np.ndarray]:
+        """(rng, photo index, H0, H1) of sample ``index``: photo pixels -> each view's pixels.
+        The rng continues with the sample's photometric draws."""
         rng = np.random.default_rng([self.seed, index])
-        img = self.images[rng.integers(len(self.images))]
-        h, w = img.shape
+        i = int(rng.integers(len(self.images)))
+        h, w = self.images[i].shape
         base = rng.uniform(*self.base_scale)
         margin = self.crop / base * 0.5
         cx = rng.uniform(min(margin, w / 2), max(w - margin, w / 2))
@@ -136,14 +138,22 @@ class HomographyPairs(torch.utils.data.Dataset):
         H1 = random_homography(rng, center + rng.normal(0, 8 / base, 2), self.crop, base * rel,
                                rng.uniform(0, self.max_rotation), perspective=8e-4 * base,
                                shear=rng.uniform(-0.15, 0.15))
+        return rng, i, H0, H1
+
+    def render(self, img: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(view, valid mask) of ``img`` warped by ``H``, before photometric changes."""
         size = (self.crop, self.crop)
-        ones = np.ones_like(img, dtype=np.uint8)
+        clean = cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR)
+        mask = cv2.warpPerspective(np.ones_like(img, dtype=np.uint8), H, size, flags=cv2.INTER_NEAREST) > 0
+        return clean, mask
+
+    def __getitem__(self, index: int):
+        rng, i, H0, H1 = self.geometry(index)
         views, masks, corners = [], [], []
         for H in (H0, H1):
-            clean = cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR)
-            mask = cv2.warpPerspective(ones, H, size, flags=cv2.INTER_NEAREST) > 0
+            clean, mask = self.render(self.images[i], H)
             corners.append(corner_targets(clean, mask, self.crop * self.crop // 64))
-            views.append(_photometric(clean, rng))
+            views.append(photometric(clean, rng))
             masks.append(mask)
         H01 = H1 @ np.linalg.inv(H0)
         t = lambda a: torch.from_numpy(a)[None]  # noqa: E731

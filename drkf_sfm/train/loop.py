@@ -19,14 +19,20 @@ from tqdm import tqdm
 from ..atomic import atomic_path
 from ..models import MOFA, RKFConv2d, build_model, load_model, save_model
 from .data import HomographyPairs, batch, default_train_dirs, load_images
-from .losses import descriptor_loss, detector_bce, detector_losses, distillation_loss, localization_loss
+from .distill_data import DistillPairs
+from .losses import (descriptor_loss, detector_bce, detector_losses, distillation_loss, keypoint_map,
+                     localization_loss, teacher_descriptor_loss, teacher_score_loss)
+from .teacher import TEACHER_SCALES, TargetStore
 
 STAGES = {
-    # stage: (variant, distilled)
-    "base": ("base", False),
-    "rkf": ("rkf", False),
-    "dbase": ("base", True),
-    "drkf": ("rkf", True),
+    # stage: (variant, teacher): "mofa" = MOFA over trained base weights (--teacher), run live;
+    # "peer" = stored targets of MOFA over a pretrained peer (--teacher-targets, train.teacher)
+    "base": ("base", None),
+    "rkf": ("rkf", None),
+    "dbase": ("base", "mofa"),
+    "drkf": ("rkf", "mofa"),
+    "dbase-peer": ("base", "peer"),
+    "drkf-peer": ("rkf", "peer"),
 }
 
 
@@ -54,7 +60,11 @@ class TrainConfig:
     w_rep: float = 1.0
     w_peak: float = 0.5
     w_loc: float = 0.0  # keypoint reprojection (sub-pixel localisation) term; 0 = off
-    teacher: str = ""  # weights of the trained base model (distilled stages)
+    teacher: str = ""  # weights of the trained base model ("mofa" stages)
+    teacher_targets: str = ""  # folder of stored peer-teacher targets ("peer" stages)
+    teacher_scales: list = field(default_factory=lambda: list(TEACHER_SCALES))
+    desc_stride: int = 8
+    stages: list = field(default_factory=list)  # network widths; empty: NetConfig's default
     init: str = ""  # optional weights to start from
     checkpoint_every: int = 250
     max_side: int = 1200
@@ -78,11 +88,14 @@ class Trainer:
         variant, self.distilled = STAGES[cfg.stage]
         extra = {"fusion": cfg.fusion, "fusion_init": cfg.fusion_init} if variant == "rkf" else {}
         extra["fine_detector"] = cfg.fine_detector
+        extra["desc_stride"] = cfg.desc_stride
+        if cfg.stages:
+            extra["stages"] = [tuple(st) for st in cfg.stages]
         self.model = build_model(variant, n_rot=cfg.n_rot, **extra).to(self.device).train()
         if cfg.init:
             self._init_from(cfg.init)
         self.teacher = None
-        if self.distilled:
+        if self.distilled == "mofa":
             if not cfg.teacher:
                 raise ValueError(f"stage {cfg.stage} needs --teacher (weights of the trained base model)")
             self.teacher = MOFA(load_model(cfg.teacher).to(self.device).eval(), cfg.n_rot)
@@ -91,7 +104,13 @@ class Trainer:
         if images is None:
             dirs = [Path(d) for d in cfg.images] or default_train_dirs()
             images = load_images(dirs, cfg.max_side)
-        self.data = HomographyPairs(images, crop=cfg.crop, seed=cfg.seed)
+        if self.distilled == "peer":
+            if not cfg.teacher_targets:
+                raise ValueError(f"stage {cfg.stage} needs --teacher-targets (pipelines/teacher_targets.py)")
+            self.data = DistillPairs(images, TargetStore(Path(cfg.teacher_targets)), cfg.teacher_scales,
+                                     crop=cfg.crop, seed=cfg.seed)
+        else:
+            self.data = HomographyPairs(images, crop=cfg.crop, seed=cfg.seed)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self._lr_factor)
         self.step_idx = 0
@@ -120,7 +139,10 @@ class Trainer:
         return warm * 0.5 * (1 + math.cos(math.pi * min(step, self.cfg.iterations) / self.cfg.iterations))
 
     def losses(self, step: int) -> dict[str, torch.Tensor]:
-        img0, img1, H, m0, m1, c0, c1 = (t.to(self.device) for t in batch(self.data, step, self.cfg.batch_size))
+        items = [t.to(self.device) for t in batch(self.data, step, self.cfg.batch_size)]
+        if self.distilled == "peer":
+            return self._peer_losses(*items)
+        img0, img1, H, m0, m1, c0, c1 = items
         both = self.model.dense(torch.cat([img0, img1]))
         b = img0.shape[0]
         out0 = {k: v[:b] for k, v in both.items()}
@@ -142,6 +164,29 @@ class Trainer:
                 t = self.teacher.dense(torch.cat([img0, img1]))
             d, s = distillation_loss(both, t, self.cfg.lambda1)
             terms["dis_desc"], terms["dis_score"] = self.cfg.lambda2 * d, self.cfg.lambda2 * s
+        terms["total"] = sum(terms.values())
+        return terms
+
+    def _peer_losses(self, img0, img1, H, m0, m1, kp0, desc0, valid0, ts0, kp1, desc1, valid1, ts1):
+        """L_ori (InfoNCE, repeatability, localisation; detector taught the teacher's keypoints)
+        + lambda2 * L_dis against the stored peer teacher (descriptors at its keypoints, local
+        score softmax)."""
+        cfg = self.cfg
+        both = self.model.dense(torch.cat([img0, img1]))
+        b = img0.shape[0]
+        out0 = {k: v[:b] for k, v in both.items()}
+        out1 = {k: v[b:] for k, v in both.items()}
+        terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=cfg.desc_loss, detach_scores=True)}
+        terms["rep"] = cfg.w_rep * detector_losses(out0, out1, H, m0, m1)[0]
+        hw = img0.shape[-2:]
+        terms["det"] = cfg.w_det * 0.5 * (detector_bce(out0, keypoint_map(kp0, valid0, hw), m0)
+                                          + detector_bce(out1, keypoint_map(kp1, valid1, hw), m1))
+        if cfg.w_loc > 0:
+            terms["loc"] = cfg.w_loc * localization_loss(out0, out1, H, m0, m1)
+        terms["dis_desc"] = cfg.lambda2 * 0.5 * (teacher_descriptor_loss(out0, kp0, desc0, valid0)
+                                                 + teacher_descriptor_loss(out1, kp1, desc1, valid1))
+        terms["dis_score"] = cfg.lambda2 * cfg.lambda1 * 0.5 * (teacher_score_loss(out0, ts0, m0)
+                                                                + teacher_score_loss(out1, ts1, m1))
         terms["total"] = sum(terms.values())
         return terms
 

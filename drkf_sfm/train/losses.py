@@ -29,6 +29,8 @@ constant for the student), so the score term is a KL divergence: same gradients,
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -58,6 +60,13 @@ def _sample(maps: torch.Tensor, xy: torch.Tensor, size_hw) -> torch.Tensor:
     return F.grid_sample(maps, grid[:, None], mode="bilinear", align_corners=False)[:, :, 0]
 
 
+def _map_extent(desc: torch.Tensor, scores: torch.Tensor) -> tuple[int, int]:
+    """Image extent (h, w) in pixels covered by a descriptor map of any stride: the input padded
+    to whole cells."""
+    h, w = scores.shape[-2:]
+    return CELL * math.ceil(h / CELL), CELL * math.ceil(w / CELL)
+
+
 def correspondences(H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor, grid_hw, image_hw):
     """Cell centres of view 0, their positions in view 1 and a validity mask."""
     b = H.shape[0]
@@ -82,9 +91,12 @@ def descriptor_loss(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor
     """
     d0, d1 = out0["descriptors"], out1["descriptors"]
     image_hw = out0["scores"].shape[-2:]
-    p0, p1, valid = correspondences(H, mask0, mask1, d0.shape[-2:], image_hw)
-    f0_all = d0.flatten(2)  # (B, D, N)
-    f1_all = F.normalize(_sample(d1, p1, image_hw), dim=1)
+    extent = _map_extent(d0, out0["scores"])
+    p0, p1, valid = correspondences(H, mask0, mask1, (extent[0] // CELL, extent[1] // CELL), image_hw)
+    # one correspondence per 8x8 cell, whatever the descriptor stride (at stride 8 these
+    # samples are the map's own values)
+    f0_all = F.normalize(_sample(d0, p0, extent), dim=1) if d0.shape[-1] * CELL != extent[1] else d0.flatten(2)
+    f1_all = F.normalize(_sample(d1, p1, extent), dim=1)
     s0 = F.max_pool2d(out0["scores"], CELL).flatten(2)[:, 0]  # best score in each cell
     s1 = _sample(F.max_pool2d(out1["scores"], CELL, stride=1, padding=CELL // 2)[..., :image_hw[0], :image_hw[1]],
                  p1, image_hw)[:, 0]
@@ -226,3 +238,40 @@ def distillation_loss(student: dict, teacher: dict, lambda1: float = 1.0) -> tup
     # Cross-entropy minus the teacher's entropy (= KL): same gradient, and zero when equal.
     score = (log_pt.exp() * (log_pt - log_ps)).sum(1).mean()
     return desc, lambda1 * score
+
+
+def teacher_descriptor_loss(out: dict, kp: torch.Tensor, desc: torch.Tensor,
+                            valid: torch.Tensor) -> torch.Tensor:
+    """L_dis (descriptors) against a sparse teacher: mean L2 distance between the student's
+    descriptor map sampled at the teacher keypoints ``kp`` (B, K, 2) and their teacher
+    descriptors ``desc`` (B, K, D), over ``valid`` (B, K)."""
+    d = out["descriptors"]
+    f = F.normalize(_sample(d, kp, _map_extent(d, out["scores"])), dim=1).transpose(1, 2)  # (B, K, D)
+    dist = (f - desc).norm(dim=-1)
+    return (dist * valid).sum() / valid.sum().clamp(min=1)
+
+
+def teacher_score_loss(out: dict, teacher_scores: torch.Tensor, mask: torch.Tensor,
+                       eps: float = 1e-4) -> torch.Tensor:
+    """L_dis (scores): KL of the softmax over the 8x8 pixels of each cell, student logits
+    against the teacher's (the logit of its warped score map), on cells inside ``mask``."""
+    ls = out["logits"]
+    lt = torch.logit(teacher_scores.clamp(eps, 1 - eps))
+    log_ps = F.log_softmax(F.pixel_unshuffle(ls, CELL), dim=1)
+    log_pt = F.log_softmax(F.pixel_unshuffle(lt, CELL), dim=1)
+    inside = F.avg_pool2d(mask.float(), CELL)[:, 0] > 0.999
+    kl = (log_pt.exp() * (log_pt - log_ps)).sum(1)
+    return (kl * inside).sum() / inside.sum().clamp(min=1)
+
+
+def keypoint_map(kp: torch.Tensor, valid: torch.Tensor, hw) -> torch.Tensor:
+    """(B, 1, H, W) map with 1 at the rounded ``valid`` keypoints ``kp`` (B, K, 2)."""
+    b = kp.shape[0]
+    h, w = hw
+    target = torch.zeros(b, h * w, device=kp.device)
+    xy = kp.round().long()
+    xy[..., 0].clamp_(0, w - 1)
+    xy[..., 1].clamp_(0, h - 1)
+    idx = xy[..., 1] * w + xy[..., 0]
+    target.scatter_reduce_(1, idx, valid.float(), reduce="amax")
+    return target.reshape(b, 1, h, w)

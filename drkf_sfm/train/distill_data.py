@@ -1,0 +1,99 @@
+"""Training pairs with the stored teacher's targets warped into each view (DRKF v2).
+
+The pairs are ``HomographyPairs``' (same geometry, same photometric changes); each view also
+gets the teacher's keypoints (and their descriptors) and score map from the stored scale of the
+photo closest to the view's own scale, mapped by the view's homography. So the student learns
+``student(H(I)) ~ H(teacher(I))`` without running the teacher (``train.teacher``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import torch
+
+from .data import HomographyPairs, photometric
+from .teacher import TEACHER_SCALES, TargetStore
+
+MAX_TARGETS = 1024  # teacher keypoints kept per view (the strongest), so batches stack
+BORDER = 4
+
+
+def scale_matrix(s: float) -> np.ndarray:
+    """Photo pixels -> pixels of the photo resized by ``s`` (pixel centres at integers)."""
+    return np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1.0]])
+
+
+def local_scale(H: np.ndarray, xy: np.ndarray) -> float:
+    """Square root of the Jacobian determinant of ``H`` at ``xy``: the view's zoom there."""
+    x, y = xy
+    d = H[2, 0] * x + H[2, 1] * y + H[2, 2]
+    u, v = (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / d, (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / d
+    J = np.array([[H[0, 0] - u * H[2, 0], H[0, 1] - u * H[2, 1]],
+                  [H[1, 0] - v * H[2, 0], H[1, 1] - v * H[2, 1]]]) / d
+    return math.sqrt(abs(np.linalg.det(J)))
+
+
+class DistillPairs(HomographyPairs):
+    """``(image0, image1, H, mask0, mask1, kp0, desc0, valid0, score0, kp1, desc1, valid1, score1)``.
+
+    ``kp`` (K, 2) teacher keypoints in view pixels (strongest first, ``valid`` marks the real
+    ones), ``desc`` (K, D) their teacher descriptors, ``score`` (1, crop, crop) the teacher's
+    score map warped into the view (0 outside the photo).
+    """
+
+    def __init__(self, images: list[np.ndarray], store: TargetStore, scales=TEACHER_SCALES,
+                 max_targets: int = MAX_TARGETS, **kwargs):
+        super().__init__(images, **kwargs)
+        self.store, self.scales, self.max_targets = store, tuple(scales), max_targets
+        missing = [(i, s) for i, img in enumerate(images) for s in self.scales if not store.has(img, s)]
+        if missing:
+            raise FileNotFoundError(
+                f"{len(missing)} teacher target files are missing in {store.root} (first: photo "
+                f"{missing[0][0]}, scale {missing[0][1]}); run pipelines/teacher_targets.py")
+        self._cache: dict[tuple[int, float], dict] = {}
+
+    def _targets(self, i: int, s: float) -> dict:
+        key = (i, s)
+        if key not in self._cache:  # all of them fit in memory (about 6 MB per photo and scale)
+            self._cache[key] = self.store.load(self.images[i], s)
+        return self._cache[key]
+
+    def _view_targets(self, i: int, H: np.ndarray, mask: np.ndarray):
+        centre = np.linalg.inv(H) @ np.array([(self.crop - 1) / 2, (self.crop - 1) / 2, 1.0])
+        zoom = local_scale(H, centre[:2] / centre[2])
+        s = min(self.scales, key=lambda c: abs(math.log(c / zoom)))
+        t = self._targets(i, s)
+        Hl = H @ np.linalg.inv(scale_matrix(s))  # teacher-level pixels -> view pixels
+        kp = t["keypoints"].astype(np.float64)
+        q = np.c_[kp, np.ones(len(kp))] @ Hl.T
+        q = q[:, :2] / q[:, 2:]
+        c = self.crop
+        inside = (q[:, 0] >= BORDER) & (q[:, 1] >= BORDER) & (q[:, 0] < c - 1 - BORDER) & (q[:, 1] < c - 1 - BORDER)
+        qi = np.clip(np.round(q).astype(int), 0, c - 1)
+        keep = np.flatnonzero(inside & mask[qi[:, 1], qi[:, 0]])[: self.max_targets]  # stored strongest first
+        k = len(keep)
+        kp_out = np.zeros((self.max_targets, 2), np.float32)
+        desc = np.zeros((self.max_targets, t["descriptors"].shape[1]), np.float32)
+        valid = np.zeros(self.max_targets, bool)
+        kp_out[:k], desc[:k], valid[:k] = q[keep], t["descriptors"][keep], True
+        score = cv2.warpPerspective(t["scores"].astype(np.float32), Hl, (c, c), flags=cv2.INTER_LINEAR)
+        return kp_out, desc, valid, score * mask
+
+    def __getitem__(self, index: int):
+        rng, i, H0, H1 = self.geometry(index)
+        views, masks, targets = [], [], []
+        for H in (H0, H1):
+            clean, mask = self.render(self.images[i], H)
+            views.append(photometric(clean, rng))
+            masks.append(mask)
+            targets.append(self._view_targets(i, H, mask))
+        H01 = H1 @ np.linalg.inv(H0)
+        t = torch.from_numpy
+        out = [t(views[0])[None], t(views[1])[None], t(H01 / H01[2, 2]).float(),
+               t(masks[0])[None], t(masks[1])[None]]
+        for kp, desc, valid, score in targets:
+            out += [t(kp), t(desc), t(valid), t(score)[None]]
+        return tuple(out)
