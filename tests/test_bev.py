@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import importlib
 import json
 import math
 from pathlib import Path
@@ -482,7 +484,7 @@ def test_evaluation_resumes_from_pair_cache(tmp_path, monkeypatch):
 
     def no_ransac(*a, **k):
         raise AssertionError("a cached pair was scored again")
-    monkeypatch.setattr(bev.pose, "estimate_relative_pose", no_ransac)
+    monkeypatch.setattr(pose, "estimate_relative_pose", no_ransac)
     second = bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res2", **kw)["sift"]
     assert second["pairs_reused_from_cache"] == first["n_pairs"]
     for k in ("maa_rot", "maa_trans", "maa_both", "per_bin", "mean_matches"):
@@ -500,7 +502,7 @@ def test_concurrent_evaluations_into_one_folder_keep_both(tmp_path, monkeypatch)
     kw = dict(max_keypoints=512, matcher=_matcher(), progress=False, plot=False,
               cache_dir=tmp_path / "cache", max_pairs=2)
     results_file = tmp_path / "res" / "results.json"
-    digest = bev.hashlib.sha1((tmp_path / "bev" / "bev.json").read_bytes()).hexdigest()[:12]
+    digest = hashlib.sha1((tmp_path / "bev" / "bev.json").read_bytes()).hexdigest()[:12]
     summarize = bev.summarize
 
     def other_run_finishes_meanwhile(*a, **k):
@@ -509,7 +511,9 @@ def test_concurrent_evaluations_into_one_folder_keep_both(tmp_path, monkeypatch)
         results_file.write_text(json.dumps(done))
         return summarize(*a, **k)
 
-    monkeypatch.setattr(bev, "summarize", other_run_finishes_meanwhile)
+    # the package re-exports the function; evaluate() calls the one of its own module
+    monkeypatch.setattr(importlib.import_module("drkf_sfm.bench.bev.evaluate"), "summarize",
+                        other_run_finishes_meanwhile)
     bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res", **kw)
     saved = json.loads(results_file.read_text())
     assert set(saved) == {"sift", "other"}
