@@ -1,0 +1,120 @@
+"""Survey outputs for the tools surveyors use, made from a ``reconstruct`` output folder.
+
+``write_all(OUT)`` reads the model, report.json, database and the photos' EXIF and writes
+``points.laz`` / ``points.las`` (georeferenced, map CRS), ``cameras.geojson``, ``cameras.kml``
+and ``report.html`` beside them, then logs every output file of the folder. Called at the end
+of ``reconstruct`` / ``map`` and by ``drkf-sfm export``. See docs/outputs.md.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Callable
+
+from .. import atomic
+from ..errors import UserError
+
+logger = logging.getLogger(__name__)
+
+STATE_NAME = "export.json"
+# Every file or folder a run can leave in OUT, in the order they are listed (docs/outputs.md).
+OUTPUT_FILES = ("sparse/0", "points.laz", "points.las", "points.ply", "cameras.geojson",
+                "cameras.kml", "report.json", "report.html", "overview.png", "database.db",
+                "features.h5", "matches.h5", "pairs.txt", "state.json", STATE_NAME,
+                "sparse/models")
+
+
+def _previous(output_dir: Path) -> dict:
+    try:
+        return json.loads((output_dir / STATE_NAME).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _size(path: Path) -> int:
+    if path.is_dir():
+        return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+    return path.stat().st_size
+
+
+def _log_failure(what: str, e: Exception) -> None:
+    # a user's mistake (UserError) is one line; anything else is a bug: keep its traceback
+    if isinstance(e, UserError):
+        logger.error("[export] %s: %s", what, e)
+    else:
+        logger.exception("[export] %s", what)
+
+
+def list_outputs(output_dir: str | Path) -> list[str]:
+    """The known output files present in ``output_dir`` (relative names)."""
+    output_dir = Path(output_dir)
+    return [n for n in OUTPUT_FILES if (output_dir / n).exists()]
+
+
+def log_outputs(output_dir: str | Path) -> None:
+    """Log every output file of the folder with its size."""
+    output_dir = Path(output_dir)
+    names = list_outputs(output_dir)
+    logger.info("[outputs] %s:", output_dir)
+    for n in names:
+        logger.info("  %-16s %9.1f kB", n + ("/" if (output_dir / n).is_dir() else ""),
+                    _size(output_dir / n) / 1e3)
+
+
+def write_all(output_dir: str | Path, image_dir: str | Path | None = None,
+              crs: str | None = None, strict: bool = False) -> list[Path]:
+    """Write every export of a reconstruct output folder; returns the files written.
+
+    ``image_dir``: the photos (EXIF GPS); None takes the folder the last export used.
+    ``crs``: map CRS (``EPSG:XXXX``); None keeps a CRS asked for at the last export, else the
+    survey's UTM zone. With ``strict`` False (inside ``reconstruct``) a failing export is
+    logged and skipped, so a finished reconstruction is never lost to it; ``strict`` raises.
+    """
+    from . import geojson, html_report, kml, las, survey as survey_mod
+
+    output_dir = Path(output_dir)
+    prev = _previous(output_dir)
+    if image_dir is None and prev.get("image_dir"):
+        image_dir = Path(prev["image_dir"])
+        if not image_dir.is_dir():
+            logger.warning("The photo folder of the last export, %s, is gone: exporting without "
+                           "EXIF GPS (pass --images).", image_dir)
+            image_dir = None
+    requested = crs if crs is not None else prev.get("crs_requested")
+    try:
+        survey = survey_mod.load(output_dir, image_dir, requested)
+    except Exception as e:
+        if strict:
+            raise
+        _log_failure(f"could not read {output_dir} back; no exports written", e)
+        return []
+
+    written: list[Path] = []
+
+    def attempt(label: str, fn: Callable[[], Path | None]) -> None:
+        logger.info("[export] %s", label)
+        try:
+            path = fn()
+        except Exception as e:
+            if strict:
+                raise
+            _log_failure(f"{label} failed; the other outputs are unaffected", e)
+            return
+        if path is not None:
+            written.append(path)
+
+    attempt("point cloud (LAS)", lambda: las.write(survey))
+    attempt("cameras (GeoJSON)", lambda: geojson.write(survey))
+    attempt("cameras (KML)", lambda: kml.write(survey))
+    state = {"image_dir": str(Path(image_dir).resolve()) if image_dir else None,
+             "crs_requested": requested,
+             "crs": survey.frame.crs_name if survey.frame is not None else None,
+             "files": [p.name for p in written] + [html_report.NAME]}
+    atomic.write_json(output_dir / STATE_NAME, state)
+    files = [n for n in list_outputs(output_dir) if n != "sparse/models"] + [html_report.NAME]
+    attempt("quality report (HTML)",
+            lambda: html_report.write(survey, sorted(set(files), key=files.index)))
+    log_outputs(output_dir)
+    return written
