@@ -7,6 +7,8 @@ import shutil
 from pathlib import Path
 
 import pycolmap
+from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from .database import set_colmap_verbosity
 
@@ -31,6 +33,33 @@ def database_has_priors(database_path: str | Path) -> bool:
         return db.num_pose_priors() > 0
 
 
+class _Progress:
+    """A tqdm bar of the images registered in the model being built, fed by pycolmap's mapper
+    callbacks (called after the initial pair and after each further image is registered), so
+    a long mapping shows a sign of life and an estimate at no cost to the mapper."""
+
+    def __init__(self, num_images: int) -> None:
+        self.bar = tqdm(total=num_images, desc="[map] images registered", unit="img")
+        self.model = 0
+
+    def initial_pair(self) -> None:
+        # Each new model (a restart after a failed start, or a second block) counts from 2.
+        self.model += 1
+        if self.model > 1:
+            self.bar.set_postfix_str(f"model {self.model}", refresh=False)
+        self.bar.n = 2
+        self.bar.refresh()
+
+    def next_image(self) -> None:
+        self.bar.update(1)
+
+    def __enter__(self) -> "_Progress":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.close()
+
+
 def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str | Path,
                 use_priors: bool = True, random_seed: int = 0, num_threads: int = 2,
                 verbose: bool = False) -> pycolmap.Reconstruction | None:
@@ -50,8 +79,13 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         num_threads=num_threads, random_seed=random_seed,
         use_prior_position=use_priors,
         use_robust_loss_on_prior_position=use_priors)
-    models = pycolmap.incremental_mapping(str(database_path), str(image_dir), str(work),
-                                          options=options)
+    with pycolmap.Database.open(str(database_path)) as db:
+        num_images = db.num_images()
+    with _Progress(num_images) as progress, logging_redirect_tqdm():
+        models = pycolmap.incremental_mapping(
+            str(database_path), str(image_dir), str(work), options=options,
+            initial_image_pair_callback=progress.initial_pair,
+            next_image_callback=progress.next_image)
     if not models:
         logger.warning("Mapping: no model could be built (too few verified matches?).")
         return None
