@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "drkf_sfm.features.cli",
     "drkf_sfm.matching.cli",
     "drkf_sfm.sfm.cli",
+    "drkf_sfm.export.cli",
     "drkf_sfm.bench.cli",
     "drkf_sfm.bench.bev_cli",
     "drkf_sfm.train.cli",

@@ -26,6 +26,7 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 import pycolmap
 
+from .. import export
 from ..errors import UserError
 from ..features import h5io
 from . import database, exif, georef, mapping, report
@@ -206,6 +207,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
     report.write_json(output_dir / "report.json", rep)
     logger.info("[report] %s", output_dir / "report.json")
+    export.write_all(output_dir, image_dir=image_dir)  # LAS, GeoJSON, KML, HTML; lists outputs
     return rec
 
 
