@@ -8,11 +8,9 @@ matcher (``drkf_sfm.matching.match.mutual_nn``), so differences come from the fe
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import platform
 import re
-import time
 from collections import Counter
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence as Seq
@@ -21,8 +19,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..atomic import atomic_path, write_json
+from ..atomic import write_json
 from ..errors import UserError
+from .feature_store import FeatureStore, store_folder
 from .homography import SPLITS, AerialConfig, Sequence, load_split, parse_dataset
 from .metrics import THRESHOLDS, MMAAccumulator, PairResult, match_errors, pair_accuracy
 
@@ -103,13 +102,6 @@ def resolve_methods(methods: Iterable[MethodSpec] | Mapping[str, Extractor], max
     return resolved, skipped
 
 
-def _as_features(out: dict) -> dict:
-    kp = np.asarray(out["keypoints"], dtype=np.float32).reshape(-1, 2)
-    desc = np.asarray(out["descriptors"], dtype=np.float32)
-    desc = desc.reshape(len(kp), -1) if len(kp) else desc.reshape(0, desc.shape[-1] if desc.ndim == 2 else 1)
-    return {"keypoints": kp, "descriptors": desc}
-
-
 def match_pair(f0: dict, f1: dict, matcher: Matcher) -> np.ndarray:
     """Mutual-NN ``matches0`` (N0,) int64 with -1 for unmatched; no matches when a side is empty."""
     n0, n1 = len(f0["keypoints"]), len(f1["keypoints"])
@@ -138,9 +130,9 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
         work_size: long side (px) of the aerial reference images; HPatches stays native.
         cache_dir: where generated aerial views live; default ``<output>/cache``. Features
             of methods with a ``fingerprint`` (every named extractor) are kept there too, under
-            ``features/FINGERPRINT/``, keyed by the image's content: a rerun, or a run that adds
-            methods, extracts only what it has not seen (times per image are those measured
-            when the features were computed).
+            ``features/FINGERPRINT/``, keyed by the image's content (``feature_store``): a
+            rerun, or a run that adds methods, extracts only what it has not seen (times per
+            image are those measured when the features were computed).
     Returns:
         The dict written to ``results.json``.
     """
@@ -185,42 +177,18 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
     }
     total_pairs = sum(info["n_pairs"] for info in split_info.values())
     for name, extractor in resolved:
-        cache: dict[str, dict] = {}
-        times: list[float] = []
         fingerprint = getattr(extractor, "fingerprint", None)
-        disk = cache_dir / "features" / re.sub(r"[^A-Za-z0-9_.-]+", "_", fingerprint) \
-            if fingerprint else None
+        store = FeatureStore(extractor, store_folder(cache_dir / "features", fingerprint)
+                             if fingerprint else None)
 
         def features(key: str, load: Callable[[], np.ndarray]) -> dict:
-            if key in cache:
-                return cache[key]
-            img = load()
-            path = None
-            if disk is not None:
-                digest = hashlib.sha1(np.ascontiguousarray(img).tobytes()).hexdigest()[:16]
-                path = disk / f"{digest}-{img.shape[1]}x{img.shape[0]}.npz"
-            if path is not None and path.is_file():
-                with np.load(path) as z:
-                    f = {"keypoints": z["keypoints"], "descriptors": z["descriptors"]}
-                    times.append(float(z["seconds"]))
-            else:
-                t0 = time.perf_counter()
-                f = _as_features(extractor(img))
-                times.append(time.perf_counter() - t0)
-                if path is not None:
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    # runs sharing --cache-dir may extract one view at once: atomic_path's
-                    # temp name is per process
-                    with atomic_path(path, ".npz") as tmp:
-                        np.savez(tmp, seconds=times[-1], **f)
-            if uses[key] > 1:
-                cache[key] = f
-            return f
+            # images used by several pairs stay in memory
+            return store.get(key, load, remember=uses[key] > 1)
 
         bar = tqdm(total=total_pairs, desc=f"{name:>14s}", unit="pair", disable=not progress, leave=True)
         for split, sequences in datasets.items():
             acc = MMAAccumulator(thresholds)
-            times.clear()  # per split; references cached from an earlier split cost nothing here
+            store.times.clear()  # per split; references cached from an earlier split cost nothing here
             for seq in sequences:
                 f0 = features(seq.reference.key, seq.reference.load)
                 for k, view in enumerate(seq.targets):
@@ -239,6 +207,7 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
                             keys=(seq.reference.key, view.key))
                     bar.update(1)
             entry = acc.summary()
+            times = store.times
             entry["time_per_image_s"] = round(float(np.mean(times)), 4) if times else None
             groups = acc.summary_by_group()
             if groups:

@@ -12,15 +12,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from ...atomic import atomic_path, write_json
+from ...atomic import write_json
 from ...errors import UserError
 from .. import pose
+from ..feature_store import FeatureStore, file_digest, file_key, safe_name, store_folder
 from .geometry import CORRECT_PX, DEPTH_RADIUS_PX, load_depth, reprojection_errors
 from .plots import draw_matches, plot_curves
 from .sampling import bin_index, bin_label, num_bins
@@ -29,60 +29,39 @@ from .schema import BEV_JSON, load_bev
 RESULTS_JSON = "results.json"
 
 
-def _safe(name: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
-
-
-def _file_digest(path: Path) -> str:
-    return hashlib.sha1(path.read_bytes()).hexdigest()[:12]
-
-
 class FeatureCache:
-    """Features of one method, per picture: computed once, kept as .npz under ``folder``.
+    """Features of one method for the pictures of a BEV folder (``root``), in the shared
+    ``FeatureStore`` at ``folder``.
 
-    Files are keyed by image name and a digest of the picture's bytes, so one cache folder can
-    serve several BEV builds (the rolled build shares its real pictures with the default one)
-    and two surveys with the same file names never mix.
+    Files are keyed by image name and a digest of the picture's bytes (``file_key``), so one
+    store can serve several BEV builds (the rolled build shares its real pictures with the
+    default one) and two surveys with the same file names never mix.
     """
 
     def __init__(self, extractor: Callable[[np.ndarray], dict], folder: Path, root: Path,
                  keep: int = 32):
-        self.extractor, self.folder, self.root, self.keep = extractor, folder, root, keep
-        self.memory: dict[str, dict[str, np.ndarray]] = {}
+        # image0s recur in runs of pairs: keep a few in memory
+        self.store = FeatureStore(extractor, folder, keep=keep)
+        self.root = root
         self.digests: dict[str, str] = {}
-        self.times: list[float] = []
-        folder.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def times(self) -> list[float]:
+        """Seconds of the extractions this cache ran (pictures found on disk not counted)."""
+        return self.store.measured
 
     def key(self, name: str, file: str) -> str:
         """Cache key of a picture: its name and content digest."""
         if name not in self.digests:
-            self.digests[name] = f"{_safe(name)}-{_file_digest(self.root / file)}"
+            self.digests[name] = file_key(name, self.root / file)
         return self.digests[name]
 
     def __call__(self, name: str, file: str) -> dict[str, np.ndarray]:
-        if name in self.memory:
-            return self.memory[name]
-        path = self.folder / (self.key(name, file) + ".npz")
-        if path.is_file():
-            with np.load(path) as f:
-                feats = {k: f[k] for k in ("keypoints", "descriptors")}
-        else:
+        def load() -> np.ndarray:
             from ...features.images import read_image
-            img = read_image(self.root / file)
-            t0 = time.perf_counter()
-            out = self.extractor(img)
-            self.times.append(time.perf_counter() - t0)
-            kp = np.asarray(out["keypoints"], np.float32).reshape(-1, 2)
-            desc = np.asarray(out["descriptors"], np.float32).reshape(len(kp), -1)
-            feats = {"keypoints": kp, "descriptors": desc}
-            # two runs of one method may extract the same picture at once: atomic_path's temp
-            # name is per process
-            with atomic_path(path, ".npz") as tmp:
-                np.savez(tmp, **feats)
-        if len(self.memory) >= self.keep:  # image0s recur in runs of pairs; keep a few
-            self.memory.pop(next(iter(self.memory)))
-        self.memory[name] = feats
-        return feats
+            return read_image(self.root / file)
+
+        return self.store.get(name, load, key=self.key(name, file))
 
 
 class PairCache:
@@ -288,15 +267,16 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
     for name, extractor in resolved:
         # keyed by what the extractor computes: a retrained model gets a fresh cache
         fingerprint = getattr(extractor, "fingerprint", f"{name}-n{max_keypoints}")
-        cache = FeatureCache(extractor, cache_root / _safe(fingerprint), root)
-        scored = PairCache(cache_root / _safe(fingerprint), record_settings)
+        folder = store_folder(cache_root, fingerprint)
+        cache = FeatureCache(extractor, folder, root)
+        scored = PairCache(folder, record_settings)
         records, reused = [], 0
         bar = tqdm(pairs, desc=f"{name:>12s}", unit="pair", disable=not progress)
         for i, p in enumerate(bar):
             c0, c1 = images[p["image0"]], images[p["image1"]]
             depth_file = root / c0["depth"] if c0.get("depth") else None
             key = scored.key(cache.key(p["image0"], c0["file"]), cache.key(p["image1"], c1["file"]),
-                             c0, c1, _file_digest(depth_file) if depth_file else None)
+                             c0, c1, file_digest(depth_file) if depth_file else None)
             rec = scored.get(key)
             picture = plot and i in pictures
             if rec is None or picture:
@@ -319,7 +299,7 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
                 err = (f"{rec['err_rot']:.2f} deg" if rec["err_rot"] is not None else "failed")
                 draw_matches(read_image(root / c0["file"]), read_image(root / c1["file"]),
                              *matched_keypoints(f0, f1, m0), reproj,
-                             output / "matches" / _safe(name)
+                             output / "matches" / safe_name(name)
                              / f"{i:04d}_{p['rotation_deg']:05.1f}deg.jpg",
                              f"{name}: {p['rotation_deg']:.1f} deg, {rec['n_matches']} matches, "
                              f"rotation error {err}")
@@ -331,7 +311,7 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
             "settings": {**settings, "max_pairs": max_pairs},
             "pairs_reused_from_cache": reused,
         })
-        write_json(output / f"pairs-{_safe(name)}.json", records, indent=0)
+        write_json(output / f"pairs-{safe_name(name)}.json", records, indent=0)
         # after every method, so a long run that is stopped keeps what it finished; read again
         # first, so another bev-eval writing into the same folder meanwhile keeps its methods
         results = _read_results(results_path, bev_digest)
