@@ -16,10 +16,12 @@ from drkf_sfm import cli
 from drkf_sfm.errors import UserError
 from drkf_sfm.features import extract, h5io
 from drkf_sfm.features.images import read_image
-from drkf_sfm.matching import match, pairs
+from drkf_sfm.matching import confs, match, pairs
+from drkf_sfm.matching.matchers.mutual_nn import MutualNN
 
 torch.set_num_threads(1)
 from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
+from mutual_nn_reference import reference_mutual_nn  # noqa: E402
 needs_data = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra images not available")
 FIRST10 = [f"IMG_{i}.jpg" for i in range(9354, 9364)]
 
@@ -237,11 +239,12 @@ def test_match_main_layout_resume(features, tmp_path, monkeypatch, caplog):
     pairs_path = pairs.write_pairs([(names[0], names[1]), (names[1], names[0]), (names[1], names[2]),
                                     (names[0], "gone.png"), (names[2], names[2])], tmp_path / "p.txt")
     calls = []
-    real = match.mutual_nn
-    monkeypatch.setattr(match, "mutual_nn", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = MutualNN.match
+    monkeypatch.setattr(MutualNN, "match", lambda self, *a: calls.append(1) or real(self, *a))
     out = tmp_path / "m.h5"
+    conf = {"model": {"name": "mutual-nn", "ratio": 0.9}}
     with caplog.at_level(logging.WARNING):
-        match.main(feature_path, pairs_path, out, ratio=0.9)
+        assert match.main(conf, pairs_path, feature_path, out) == out
     assert len(calls) == 2  # reversed duplicate, self pair and the pair without features dropped
     assert "gone.png" in caplog.text
     n0 = len(h5io.read_features(feature_path, names[0])["keypoints"])
@@ -250,25 +253,39 @@ def test_match_main_layout_resume(features, tmp_path, monkeypatch, caplog):
         assert g["matches0"].dtype == np.int32 and g["matches0"].shape == (n0,)
         assert g["matching_scores0"].dtype == np.float32 and g["matching_scores0"].shape == (n0,)
         assert json_conf(f)["features"]["output"] == "feats-sift-n300-r320"
+        assert json_conf(f)["output"] == "matches-mutual-nn-r0.9_feats-sift-n300-r320"
     m, s = h5io.read_matches(out, names[1], names[0])
     assert len(m) > 30 and (s > 0).all()
-    # Independent check: the stored matches are mutual_nn's on the stored descriptors.
+    # Independent check: the stored matches are the original algorithm's on the stored descriptors.
     d0 = torch.from_numpy(h5io.read_features(feature_path, names[0])["descriptors"].T.copy())
     d1 = torch.from_numpy(h5io.read_features(feature_path, names[1])["descriptors"].T.copy())
-    ref, _ = real(d0, d1, ratio=0.9)
+    ref, _ = reference_mutual_nn(d0, d1, ratio=0.9)
     np.testing.assert_array_equal(m[:, ::-1], np.stack([np.flatnonzero(ref >= 0),
                                                         ref[ref >= 0].numpy()], -1))
 
     # Resume: nothing left to match; then a pairs file listing one new pair (reversed order
-    # of a stored one plus a new one) matches only the new one.
+    # of a stored one plus a new one) matches only the new one. The conf by name is the same.
     calls.clear()
-    match.main(feature_path, pairs_path, out, ratio=0.9)
+    match.main("mutual-nn-ratio", pairs_path, feature_path, out)
     assert calls == []
     pairs.write_pairs([(names[1], names[0]), (names[2], names[0])], pairs_path)
-    match.main(feature_path, pairs_path, out, ratio=0.9)
+    match.main(conf, pairs_path, feature_path, out)
     assert len(calls) == 1
     with pytest.raises(UserError, match="matches-mutual-nn-r0.9"):
-        match.main(feature_path, pairs_path, out, ratio=0.8)
+        match.main(confs.make_conf(ratio=0.8), pairs_path, feature_path, out)
+    # The old call order still works (deprecated) and writes what the new one does.
+    with pytest.warns(DeprecationWarning):
+        match.main(feature_path, pairs_path, tmp_path / "old.h5", ratio=0.9)
+    match.main(conf, pairs_path, feature_path, tmp_path / "new.h5")
+    assert _datasets(tmp_path / "old.h5") == _datasets(tmp_path / "new.h5")
+
+
+def _datasets(path: Path) -> dict[str, bytes]:
+    with h5py.File(path, "r") as f:
+        out = {}
+        f.visititems(lambda k, v: out.__setitem__(k, v[()].tobytes())
+                     if isinstance(v, h5py.Dataset) else None)
+        return out
 
 
 def json_conf(f: h5py.File) -> dict:

@@ -28,13 +28,20 @@ def register(subparsers) -> None:
     p.add_argument("--overlap", type=int, default=10, help="sequential: window (default 10)")
     p.set_defaults(func=run_pairs)
 
+    from .confs import DEFAULT, conf_names
+
     m = subparsers.add_parser(
         "match", help="match features of image pairs (mutual nearest neighbours)",
-        description="Mutual nearest-neighbour matching into an hloc matches.h5. Re-running the "
-                    "same command resumes; pairs already in the file are skipped.")
+        description="Match the features of each pair into an hloc matches.h5 (default: mutual "
+                    "nearest neighbours). Re-running the same command resumes; pairs already "
+                    "in the file are skipped.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="matchers:\n" + "\n".join(f"  {k:16s} {v}" for k, v in conf_names().items()))
     m.add_argument("--features", type=Path, required=True, help="features .h5 (drkf-sfm extract)")
     m.add_argument("--pairs", type=Path, required=True, help="pairs .txt (drkf-sfm pairs)")
     m.add_argument("--output", "-o", type=Path, required=True, help="matches .h5 file")
+    m.add_argument("--matcher", default=DEFAULT, metavar="CONF",
+                   help=f"matcher conf or plug-in matcher (see below; default {DEFAULT})")
     m.add_argument("--ratio", type=float, default=None, help="Lowe ratio test threshold, e.g. 0.9")
     m.add_argument("--max-distance", type=float, default=None,
                    help="largest L2 distance between unit descriptors (0..2), e.g. 0.7")
@@ -52,8 +59,11 @@ def run_pairs(args: argparse.Namespace) -> int:
 
 
 def run_match(args: argparse.Namespace) -> int:
+    from .confs import make_conf
     from .match import main
 
-    main(args.features, args.pairs, args.output, ratio=args.ratio,
-         max_distance=args.max_distance, device=args.device, overwrite=args.overwrite)
+    settings = {k: v for k, v in (("ratio", args.ratio), ("max_distance", args.max_distance))
+                if v is not None}
+    main(make_conf(args.matcher, **settings), args.pairs, args.features, args.output,
+         device=args.device, overwrite=args.overwrite)
     return 0

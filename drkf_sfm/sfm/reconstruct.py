@@ -334,7 +334,7 @@ def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str
     else:
         logger.info("[match] %d pairs", len(pairs_mod.read_pairs(pairs_path)))
         with timer.stage("match"):
-            matcher.main(feature_path, pairs_path, match_path, device=device,
+            matcher.main("mutual-nn", pairs_path, feature_path, match_path, device=device,
                          overwrite=overwrite)
         state.mark("match", key)
 

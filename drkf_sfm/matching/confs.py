@@ -1,0 +1,83 @@
+"""Named matcher confs (hloc's ``match_features.confs``), built on demand, never shared.
+
+A conf is ``{"output": "matches-<name><settings>", "model": {"name": <matcher>, **settings}}``;
+``output`` encodes the settings, so files made with different settings never collide. Any
+registered matcher name (built-in or plug-in) is also a conf name: its defaults.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from types import MappingProxyType
+from typing import Any, Mapping
+
+from ..errors import UserError
+from .matchers import available_matchers, load_matcher
+from .matchers.base import BaseMatcher
+
+DEFAULT = "mutual-nn"
+
+# name -> (description, model section)
+_NAMED: Mapping[str, tuple[str, Mapping[str, Any]]] = MappingProxyType({
+    "mutual-nn": ("mutual nearest neighbours (the default)",
+                  MappingProxyType({"name": "mutual-nn"})),
+    "mutual-nn-ratio": ("mutual nearest neighbours, Lowe ratio 0.9",
+                        MappingProxyType({"name": "mutual-nn", "ratio": 0.9})),
+    "mutual-nn-dist": ("mutual nearest neighbours, L2 distance at most 0.7",
+                       MappingProxyType({"name": "mutual-nn", "max_distance": 0.7})),
+})
+
+
+def conf_names() -> dict[str, str]:
+    """Conf name -> one-line description (named confs, then plug-in matchers' defaults)."""
+    out = {name: desc for name, (desc, _) in _NAMED.items()}
+    for name in available_matchers():
+        out.setdefault(name, "plug-in matcher, default settings")
+    return out
+
+
+def make_conf(name: str = DEFAULT, **settings: Any) -> dict:
+    """The conf called ``name``, with ``settings`` (e.g. ``ratio=0.9``) overriding its model's."""
+    if name in _NAMED:
+        model = dict(_NAMED[name][1])
+    elif name in available_matchers():
+        model = {"name": name}
+    else:
+        raise UserError(f"unknown matcher conf {name!r}; choose from {', '.join(conf_names())}")
+    model.update({k: v for k, v in settings.items() if v is not None})
+    matcher = load_matcher(model)
+    return {"output": output_name(matcher), "model": {"name": matcher.name, **matcher.conf}}
+
+
+def resolve(conf: str | Mapping[str, Any] | None) -> tuple[dict, BaseMatcher]:
+    """(full conf, matcher) for a conf name or dict; a dict's ``output`` is kept if given."""
+    if conf is None or isinstance(conf, str):
+        conf = make_conf(conf or DEFAULT)
+    if not isinstance(conf, Mapping) or not isinstance(conf.get("model"), Mapping):
+        raise UserError(f"a matcher conf is a name or a dict with a 'model' section, not {conf!r}")
+    matcher = load_matcher(conf["model"])
+    full = {"output": str(conf.get("output") or output_name(matcher)),
+            "model": {"name": matcher.name, **copy.deepcopy(matcher.conf)}}
+    return full, matcher
+
+
+def output_name(matcher: BaseMatcher) -> str:
+    """``matches-<name><suffix>``, e.g. ``matches-mutual-nn-r0.9``."""
+    return f"matches-{matcher.name}{matcher.output_suffix()}"
+
+
+def file_conf(conf: Mapping[str, Any], matcher: BaseMatcher, features: Mapping | None) -> str:
+    """The canonical JSON a matches.h5 records: matcher, settings, version, the features' conf.
+
+    Flat (``{"output", "matcher", **settings, "features"}``) as files have recorded it since
+    the first release, so those files are extended rather than refused.
+    """
+    out = {"output": conf["output"], "matcher": matcher.name,
+           **{k: v for k, v in conf["model"].items() if k != "name"}, "features": features}
+    if features and "output" in features:
+        out["output"] += f"_{features['output']}"
+    version = matcher.version()
+    if version:
+        out["version"] = version
+    return json.dumps(out, sort_keys=True, separators=(",", ":"))
