@@ -25,8 +25,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
-from drkf_sfm.bench.bev import BuildOptions, build, counts_table, evaluate, markdown_table  # noqa: E402
+from drkf_sfm.bench.bev import BuildOptions, build, evaluate  # noqa: E402
 from drkf_sfm.bench.evaluate import available_methods  # noqa: E402
+from drkf_sfm.bench.tables import bev_counts_table, bev_summary_table  # noqa: E402
 from drkf_sfm.errors import UserError  # noqa: E402
 
 DEFAULT_IMAGES = str(Path(__file__).resolve().parents[1].parent / "shared/datasets/caliterra/images")
@@ -76,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"{n} pairs evaluated ({m['num_synthetic_pairs']} synthetic in the set), "
                     f"{args.min_dist:g}-{args.max_dist:g} m, {args.max_keypoints} keypoints, "
                     f"mutual NN, seed {args.seed}")
-            block = f"{head}\n\npairs per bin:\n\n{counts_table(m)}\n\n{markdown_table(results)}\n"
+            block = (f"{head}\n\npairs per bin:\n\n{bev_counts_table(m)}\n\n"
+                     f"{bev_summary_table(results)}\n")
             print(block)
             lines.append(block)
     except UserError as e:

@@ -23,9 +23,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
-from drkf_sfm.bench.evaluate import available_methods, evaluate, markdown_table  # noqa: E402
+from drkf_sfm.bench.evaluate import available_methods, evaluate  # noqa: E402
+from drkf_sfm.bench.tables import homography_table  # noqa: E402
 from drkf_sfm.errors import UserError  # noqa: E402
-
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:
         print(f"bench_homography: error: {e}", file=sys.stderr)
         return 2
-    table = markdown_table(results)
+    table = homography_table(results)
     n = {s: i["n_pairs"] for s, i in results["splits"].items()}
     header = (f"{args.dataset}, {n} pairs, {args.max_keypoints} keypoints, mutual NN, "
               f"work size {args.work_size}, seed {args.seed}")

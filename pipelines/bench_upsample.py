@@ -15,6 +15,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from drkf_sfm.bench.evaluate import evaluate  # noqa: E402
+from drkf_sfm.bench.tables import upsample_table  # noqa: E402
 from drkf_sfm.features.extractors import ModelExtractor, get_extractor  # noqa: E402
 
 
@@ -39,12 +40,7 @@ def main() -> None:
         methods.append((ex.name, ex))
     res = evaluate(args.dataset, "both", methods, output=args.output, max_images=args.max_images,
                    cache_dir=args.cache_dir, device=args.device, plot=False)
-    print("| split | method | MMA@1/3/5/10 | matches | s/view |\n|---|---|---|---|---|")
-    for split, v in res["splits"].items():
-        for name, r in v["methods"].items():
-            mma = "/".join(f"{r['mma'][str(t)]:.2f}" for t in (1, 3, 5, 10))
-            print(f"| {split} | {name} | {mma} | {r['mean_matches']:.0f} | {r['time_per_image_s']:.2f} |")
-
+    print(upsample_table(res))
 
 if __name__ == "__main__":
     main()

@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from drkf_sfm.bench import homography as hg
-from drkf_sfm.bench.evaluate import evaluate, markdown_table, match_pair
+from drkf_sfm.bench.evaluate import evaluate, match_pair
 from drkf_sfm.bench.metrics import MMAAccumulator, PairResult, match_errors, pair_accuracy, project
+from drkf_sfm.bench.tables import homography_table
 
 
 def _matcher():
@@ -313,7 +314,7 @@ def test_evaluate_with_callables(tmp_path):
         assert list(sift["mma"]) == [str(t) for t in range(1, 11)]
         assert sift["mma"]["3"] > 0.5  # SIFT on blobs under a homography: most matches right
         assert sift["mean_keypoints"] > 10 and sift["time_per_image_s"] is not None
-    assert "rotated MMA@1/3/5/10" in markdown_table(saved)
+    assert "rotated MMA@1/3/5/10" in homography_table(saved)
 
 
 def test_features_cached_on_disk_by_fingerprint(tmp_path):

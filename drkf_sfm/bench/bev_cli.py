@@ -66,7 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from .bev import BuildOptions, build, counts_table
+    from .bev import BuildOptions, build
+    from .tables import bev_counts_table
 
     opts = BuildOptions(gt_features=args.gt_features, min_dist=args.min_dist,
                         max_dist=args.max_dist, bin_deg=args.bin_deg,
@@ -76,18 +77,19 @@ def _build(args: argparse.Namespace) -> int:
                         camera_model=args.camera_model, device=args.device)
     data = build(args.images, args.output, opts, sfm_dir=args.sfm_dir, overwrite_sfm=args.overwrite)
     m = data["meta"]
-    print(counts_table(m))
+    print(bev_counts_table(m))
     print(f"{m['num_pairs']} pairs ({m['num_synthetic_pairs']} synthetic) from "
           f"{m['num_candidates']} candidates; wrote {args.output}/bev.json")
     return 0
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from .bev import evaluate, markdown_table
+    from .bev import evaluate
+    from .tables import bev_summary_table
 
     results = evaluate(args.bev, args.features, args.output, max_keypoints=args.max_keypoints,
                        device=args.device, max_pairs=args.max_pairs, num_pictures=args.pictures,
                        progress=not args.no_progress, cache_dir=args.cache_dir)
-    print(markdown_table(results))
+    print(bev_summary_table(results))
     print(f"wrote {args.output}/results.json and {args.output}/curves.png")
     return 0

@@ -33,12 +33,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .evaluate import evaluate, markdown_table
+    from .evaluate import evaluate
+    from .tables import homography_table
 
     results = evaluate(args.dataset, args.split, args.features, args.output,
                        max_keypoints=args.max_keypoints, max_images=args.max_images, seed=args.seed,
                        work_size=args.work_size, cache_dir=args.cache_dir, device=args.device,
                        thresholds=THRESHOLDS, progress=not args.no_progress)
-    print(markdown_table(results))
+    print(homography_table(results))
     print(f"wrote {args.output}/results.json and {args.output}/mma.png")
     return 0

@@ -24,6 +24,7 @@ from ..errors import UserError
 from .feature_store import FeatureStore, store_folder
 from .homography import SPLITS, AerialConfig, Sequence, load_split, parse_dataset
 from .metrics import THRESHOLDS, MMAAccumulator, PairResult, match_errors, pair_accuracy
+from .tables import homography_table
 
 log = logging.getLogger(__name__)
 
@@ -224,26 +225,4 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
     return results
 
 
-def markdown_table(results: dict, at: Seq[int] = (1, 3, 5, 10)) -> str:
-    """A markdown table of MMA@``at`` per split and method, with mean keypoints and matches."""
-    splits = list(results["splits"])
-    methods = list(dict.fromkeys(m for s in splits for m in results["splits"][s]["methods"]))
-    head = ["method"]
-    for s in splits:
-        head += [f"{s} MMA@{'/'.join(map(str, at))}", f"{s} #kp", f"{s} #matches"]
-    head.append("s/img")
-    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for m in methods:
-        cells, times = [m], []
-        for s in splits:
-            e = results["splits"][s]["methods"].get(m)
-            if e is None:
-                cells += ["n/a"] * 3
-                continue
-            cells += ["/".join(f"{e['mma'][str(t)]:.2f}" for t in at), f"{e['mean_keypoints']:.0f}",
-                      f"{e['mean_matches']:.0f}"]
-            if e.get("time_per_image_s") is not None:
-                times.append(e["time_per_image_s"])
-        cells.append(f"{np.mean(times):.2f}" if times else "n/a")
-        rows.append("| " + " | ".join(cells) + " |")
-    return "\n".join(rows)
+markdown_table = homography_table  # its name before tables.py held it

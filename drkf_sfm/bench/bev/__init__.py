@@ -11,10 +11,12 @@ are re-exported here, so ``from drkf_sfm.bench import bev; bev.build(...)`` work
 from __future__ import annotations
 
 from .. import pose
-from .build import HISTOGRAM_PNG, BuildOptions, build, counts_table
-from .evaluate import (RESULTS_JSON, FeatureCache, PairCache, evaluate, evaluate_pair,
-                       markdown_table, match_reprojection, matched_keypoints, picture_pairs,
-                       summarize)
+from ..tables import bev_counts_table as counts_table
+from ..tables import bev_summary_table as markdown_table
+from .build import HISTOGRAM_PNG, BuildOptions, build
+from .evaluate import (PAIR_CACHE, RESULTS_JSON, FeatureCache, PairCache, cached_records,
+                       evaluate, evaluate_pair, match_reprojection, matched_keypoints,
+                       method_records, picture_pairs, read_pair_cache, summarize)
 from .geometry import (CORRECT_PX, DEPTH_RADIUS_PX, View, depth_at, inplane_angle_deg,
                        load_depth, project, reprojection_errors, roll_camera, roll_image, rotz,
                        save_depth, sparse_depth, views_from_reconstruction)
@@ -27,12 +29,13 @@ from .schema import (BEV_JSON, FORMAT_VERSION, IMAGE_KEYS, PAIR_KEYS, image_entr
 
 __all__ = [
     "BEV_JSON", "CORRECT_PX", "DEFAULT_MIN_COVISIBLE", "DEPTH_RADIUS_PX", "FORMAT_VERSION",
-    "HISTOGRAM_PNG", "IMAGE_KEYS", "PAIR_KEYS", "RESULTS_JSON", "BuildOptions", "Candidate",
-    "FeatureCache", "PairCache", "SyntheticPlan", "View", "bin_candidates", "bin_index",
-    "bin_label", "build", "candidate_pairs", "counts_table", "depth_at", "draw_matches",
-    "evaluate", "evaluate_pair", "image_entry", "inplane_angle_deg", "load_bev", "load_depth",
-    "markdown_table", "match_reprojection", "matched_keypoints", "num_bins", "picture_pairs",
-    "plan_synthetic", "plot_curves", "plot_histogram", "pose", "project", "reprojection_errors",
-    "roll_camera", "roll_image", "rotz", "sample_pairs", "save_depth", "sparse_depth",
-    "summarize", "synthetic_name", "validate_bev", "views_from_reconstruction", "write_bev",
+    "HISTOGRAM_PNG", "IMAGE_KEYS", "PAIR_CACHE", "PAIR_KEYS", "RESULTS_JSON", "bin_candidates",
+    "bin_index", "bin_label", "build", "BuildOptions", "cached_records", "Candidate",
+    "candidate_pairs", "counts_table", "depth_at", "draw_matches", "evaluate", "evaluate_pair",
+    "FeatureCache", "image_entry", "inplane_angle_deg", "load_bev", "load_depth",
+    "markdown_table", "match_reprojection", "matched_keypoints", "method_records", "num_bins",
+    "PairCache", "picture_pairs", "plan_synthetic", "plot_curves", "plot_histogram", "pose",
+    "project", "read_pair_cache", "reprojection_errors", "roll_camera", "roll_image", "rotz",
+    "sample_pairs", "save_depth", "sparse_depth", "summarize", "synthetic_name",
+    "SyntheticPlan", "validate_bev", "View", "views_from_reconstruction", "write_bev",
 ]

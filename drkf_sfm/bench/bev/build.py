@@ -24,7 +24,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -234,12 +234,3 @@ def build(image_dir: str | Path, output: str | Path, options: BuildOptions | Non
                 meta["num_synthetic_pairs"], len(candidates), output / BEV_JSON)
     return data
 
-
-def counts_table(meta: Mapping[str, Any]) -> str:
-    """One markdown row of pairs per bin (real + synthetic)."""
-    real, syn = meta["real_counts_per_bin"], meta["synthetic_counts_per_bin"]
-    head = "| bin [deg] | " + " | ".join(real) + " |"
-    sep = "|---|" + "---|" * len(real)
-    r1 = "| real | " + " | ".join(str(real[k]) for k in real) + " |"
-    r2 = "| synthetic | " + " | ".join(str(syn[k]) for k in real) + " |"
-    return "\n".join([head, sep, r1, r2])

@@ -64,6 +64,49 @@ class FeatureCache:
         return self.store.get(name, load, key=self.key(name, file))
 
 
+PAIR_CACHE = "pairs.jsonl"
+
+
+def read_pair_cache(path: Path) -> dict[str, dict[str, Any]]:
+    """Key -> per-pair record of a ``pairs.jsonl`` (``PairCache``); a cut line is skipped."""
+    records: dict[str, dict[str, Any]] = {}
+    for line in Path(path).read_text().splitlines():
+        try:
+            entry = json.loads(line)
+            records[entry["key"]] = entry["record"]
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut short by an interruption
+    return records
+
+
+def cached_records(folder: str | Path) -> dict[str, dict[str, Any]]:
+    """The per-pair records a method's cache folder holds (``--cache-dir``/FINGERPRINT)."""
+    path = Path(folder) / PAIR_CACHE
+    if not path.exists():
+        raise UserError(f"{path} does not exist")
+    return read_pair_cache(path)
+
+
+def method_records(folders: Sequence[str | Path], methods: Sequence[str] | None = None
+                   ) -> dict[str, list[dict[str, Any]]]:
+    """Method -> per-pair records (``pairs-METHOD.json``) from bev-eval output folders.
+
+    A method found in several folders is taken from the first. ``methods`` picks and orders
+    them (each must be found); default every method found, sorted by name.
+    """
+    found: dict[str, list[dict[str, Any]]] = {}
+    for folder in folders:
+        for path in sorted(Path(folder).glob("pairs-*.json")):
+            name = path.stem[len("pairs-"):]
+            if name not in found:
+                found[name] = json.loads(path.read_text())
+    names = list(methods) if methods else sorted(found)
+    missing = [n for n in names if n not in found]
+    if missing:
+        raise UserError(f"no pairs-{missing[0]}.json in {', '.join(map(str, folders))}")
+    return {n: found[n] for n in names}
+
+
 class PairCache:
     """Per-pair records of one method, appended to ``folder/pairs.jsonl`` as they are scored.
 
@@ -74,16 +117,9 @@ class PairCache:
     """
 
     def __init__(self, folder: Path, settings: Mapping[str, Any]):
-        self.path = folder / "pairs.jsonl"
+        self.path = folder / PAIR_CACHE
         self.settings = json.dumps(settings, sort_keys=True)
-        self.records: dict[str, dict[str, Any]] = {}
-        if self.path.is_file():
-            for line in self.path.read_text().splitlines():
-                try:
-                    entry = json.loads(line)
-                    self.records[entry["key"]] = entry["record"]
-                except (ValueError, KeyError, TypeError):
-                    continue  # a line cut short by an interruption
+        self.records = read_pair_cache(self.path) if self.path.is_file() else {}
         folder.mkdir(parents=True, exist_ok=True)
 
     def key(self, feat0: str, feat1: str, cam0: Mapping[str, Any], cam1: Mapping[str, Any],
@@ -323,13 +359,3 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
         plot_curves(results, output / "curves.png")
     return results
 
-
-def markdown_table(results: Mapping[str, Mapping[str, Any]]) -> str:
-    """| method | maa_rot | maa_trans | maa_both | pairs | failed | matches | inliers |"""
-    rows = ["| method | mAA rot | mAA trans | mAA both | pairs | failed | matches | inliers |",
-            "|---|---|---|---|---|---|---|---|"]
-    for m, e in results.items():
-        rows.append(f"| {m} | {e['maa_rot']:.3f} | {e['maa_trans']:.3f} | {e['maa_both']:.3f} | "
-                    f"{e['n_pairs']} | {e['failed']} | {e['mean_matches']:.0f} | "
-                    f"{e['mean_inliers']:.0f} |")
-    return "\n".join(rows)
