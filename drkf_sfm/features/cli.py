@@ -5,17 +5,18 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .confs import CONF_NAMES
 
 
 def register(subparsers) -> None:
     """Add the ``extract`` sub-command."""
+    from .extractors import describe
+
     p = subparsers.add_parser(
         "extract", help="extract local features from an image folder into an HDF5 file",
         description="Extract local features (hloc features.h5 layout). Re-running the same "
                     "command resumes; images already in the file are skipped.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="features:\n" + "\n".join(f"  {k:14s} {v}" for k, v in CONF_NAMES.items())
+        epilog="features:\n" + "\n".join(f"  {k:14s} {v}" for k, v in describe().items())
                + "\n  PATH.pt        a weights file for the DRKF network")
     p.add_argument("images", type=Path, help="image folder (searched recursively)")
     p.add_argument("--output", "-o", type=Path, required=True, help="features .h5 file")

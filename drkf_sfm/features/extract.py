@@ -17,9 +17,10 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..errors import UserError
+from . import confs as named_confs
 from . import h5io
-from .confs import identity, make_conf
-from .extractors import check_extractor, get_extractor
+from .confs import identity
+from .extractors import check_extractor, conf_version, get_extractor
 from .images import ImageReadError, list_images, read_image_reduced
 
 logger = logging.getLogger(__name__)
@@ -52,18 +53,42 @@ def rescale_keypoints(keypoints: np.ndarray, original_size: tuple[int, int],
     return ((keypoints.astype(np.float64) + 0.5) * s - 0.5).astype(np.float32)
 
 
-def main(conf: str, image_dir: Path, feature_path: Path, image_list: list[str] | None = None,
-         resize_max: int = 1600, max_keypoints: int = 4096, device: str = "auto",
-         overwrite: bool = False) -> Path:
-    """Extract features ``conf`` for the images of ``image_dir`` into ``feature_path``.
+def resolve_conf(conf: str | dict, max_keypoints: int | None = None,
+                 resize_max: int | None | str = "default") -> dict:
+    """A full conf from a name, a ``.pt`` path or a conf dict, with the extractor's ``version``
+    (weights digest or library) recorded so that new weights never extend an old file."""
+    if isinstance(conf, str):
+        conf = named_confs.get(conf, max_keypoints, resize_max)
+    else:
+        conf = {"preprocessing": dict(named_confs.DEFAULT_PREPROCESSING), **conf}
+        conf["model"] = dict(conf["model"])
+        conf["preprocessing"] = dict(conf["preprocessing"])
+        if max_keypoints is not None:
+            conf["model"]["max_keypoints"] = int(max_keypoints)
+        if resize_max != "default":
+            conf["preprocessing"]["resize_max"] = int(resize_max) if resize_max else None
+        conf.setdefault("output", named_confs.output_name(conf))
+    check_extractor(conf["model"])
+    version = conf_version(conf["model"])
+    if version:
+        conf["model"]["version"] = version
+    return conf
 
-    ``image_list``: names relative to ``image_dir`` (default: every image found). Unreadable
-    or too small images are skipped with one warning each; returns ``feature_path``.
+
+def main(conf: str | dict, image_dir: Path, export_path: Path, image_list: list[str] | None = None,
+         resize_max: int | None | str = "default", max_keypoints: int | None = None,
+         device: str = "auto", overwrite: bool = False) -> Path:
+    """Extract features ``conf`` (a name from ``confs``, a ``.pt`` path or a conf dict) for the
+    images of ``image_dir`` into ``export_path`` (hloc: ``extract_features.main``).
+
+    ``resize_max`` / ``max_keypoints`` override the conf's. ``image_list``: names relative to
+    ``image_dir`` (default: every image found). Unreadable or too small images are skipped with
+    one warning each; returns ``export_path``.
     """
-    image_dir, feature_path = Path(image_dir), Path(feature_path)
-    if max_keypoints < 1:
+    image_dir, feature_path = Path(image_dir), Path(export_path)
+    if max_keypoints is not None and max_keypoints < 1:
         raise UserError(f"--max-keypoints must be at least 1, not {max_keypoints}")
-    if resize_max is not None and resize_max < 0:
+    if resize_max not in ("default", None) and resize_max < 0:
         raise UserError(f"--resize-max must be positive (or 0 for no resizing), not {resize_max}")
     if not image_dir.is_dir():
         raise UserError(f"image folder {image_dir} does not exist" if not image_dir.exists()
@@ -71,8 +96,8 @@ def main(conf: str, image_dir: Path, feature_path: Path, image_list: list[str] |
     names = list_images(image_dir) if image_list is None else [Path(n).as_posix() for n in image_list]
     if not names:
         raise UserError(f"no images (jpg, jpeg, png, tif, tiff) in {image_dir}")
-    check_extractor(conf)
-    cfg = make_conf(conf, max_keypoints, resize_max)
+    cfg = resolve_conf(conf, max_keypoints, resize_max)
+    resize_max = cfg["preprocessing"]["resize_max"]
     with h5io.open_output(feature_path, "features", identity(cfg), overwrite) as f:
         done = set(h5io.list_names(f))
         todo = [n for n in dict.fromkeys(names) if n not in done]
@@ -83,7 +108,7 @@ def main(conf: str, image_dir: Path, feature_path: Path, image_list: list[str] |
             logger.info(f"resuming: {len(names) - len(todo)} of {len(names)} images already done")
         # Built lazily: resuming a finished run (or one where only unreadable images are
         # left) needs no weights.
-        extractor = _Lazy(conf, max_keypoints, device)
+        extractor = _Lazy(cfg["model"], device)
         skipped = 0
         with logging_redirect_tqdm():
             for name in tqdm(todo, desc=f"extract {cfg['output']}", unit="img"):
@@ -97,8 +122,8 @@ def main(conf: str, image_dir: Path, feature_path: Path, image_list: list[str] |
 class _Lazy:
     """The extractor, built on first use."""
 
-    def __init__(self, conf: str, max_keypoints: int, device: str):
-        self.args, self.extractor = (conf, max_keypoints, device), None
+    def __init__(self, model_conf: dict, device: str):
+        self.args, self.extractor = (model_conf, None, device), None
 
     def __call__(self, gray: np.ndarray) -> dict:
         if self.extractor is None:
