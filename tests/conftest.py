@@ -1,13 +1,45 @@
 """Shared test paths (the read-only ../shared folder beside the repository) and helpers."""
 
 import importlib.util
+import shutil
 import struct
+import time
 from pathlib import Path
+
+import pytest
 
 _REPO = Path(__file__).resolve().parents[1]
 SHARED = next((p / "shared" for p in _REPO.parents if (p / "shared" / "datasets").is_dir()),
               _REPO.parent / "shared")
 CALITERRA = SHARED / "datasets" / "caliterra" / "images"
+
+# The small real reconstruction that test_reconstruct and test_export share (built once per
+# session): the product's default features (the shipped DRKF weights) on two neighbouring
+# strips flown in opposite directions (images rotated ~180 deg between them), 4 images each:
+# GPS spread 44 x 30 m, far from a straight line.
+RECON_FEATURES = "drkf"
+RECON_MAX_KEYPOINTS = 2048
+CALITERRA_SUBSET = ["IMG_9388.jpg", "IMG_9389.jpg", "IMG_9390.jpg", "IMG_9391.jpg",
+                    "IMG_9396.jpg", "IMG_9397.jpg", "IMG_9398.jpg", "IMG_9399.jpg"]
+
+
+@pytest.fixture(scope="session")
+def caliterra_recon(tmp_path_factory):
+    """One full ``reconstruct`` of CALITERRA_SUBSET: {images, out, rec, seconds}."""
+    from drkf_sfm.sfm import reconstruct
+
+    if not CALITERRA.is_dir():
+        pytest.skip("caliterra dataset not present")
+    root = tmp_path_factory.mktemp("recon")
+    images = root / "images"
+    images.mkdir()
+    for n in CALITERRA_SUBSET:
+        shutil.copy(CALITERRA / n, images / n)
+    out = root / "out"
+    t0 = time.perf_counter()
+    rec = reconstruct.run(images, out, features=RECON_FEATURES, pairs="gps", num_neighbors=7,
+                           max_keypoints=RECON_MAX_KEYPOINTS, device="cpu")
+    return {"images": images, "out": out, "rec": rec, "seconds": time.perf_counter() - t0}
 
 
 def load_pipeline(name: str):

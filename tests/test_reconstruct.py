@@ -7,7 +7,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -19,15 +18,10 @@ from drkf_sfm.errors import UserError
 from drkf_sfm.sfm import database, mapping, reconstruct
 
 from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
+from conftest import CALITERRA_SUBSET as SUBSET  # noqa: E402
+from conftest import RECON_FEATURES as FEATURES  # noqa: E402  (the shipped DRKF weights)
+from conftest import RECON_MAX_KEYPOINTS as MAX_KEYPOINTS  # noqa: E402
 pytestmark = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra dataset not present")
-
-# The end-to-end test runs the product's default: the shipped DRKF weights.
-FEATURES = "drkf"
-MAX_KEYPOINTS = 2048
-# Two neighbouring strips flown in opposite directions (images rotated ~180 deg between them),
-# 4 images each: GPS spread 44 x 30 m, far from a straight line.
-SUBSET = ["IMG_9388.jpg", "IMG_9389.jpg", "IMG_9390.jpg", "IMG_9391.jpg",
-          "IMG_9396.jpg", "IMG_9397.jpg", "IMG_9398.jpg", "IMG_9399.jpg"]
 
 
 def _copy(names: list[str], dst: Path) -> Path:
@@ -38,15 +32,10 @@ def _copy(names: list[str], dst: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """One full reconstruction shared by the tests below (the expensive part)."""
-    root = tmp_path_factory.mktemp("recon")
-    images = _copy(SUBSET, root / "images")
-    out = root / "out"
-    t0 = time.perf_counter()
-    rec = reconstruct.main(images, out, features=FEATURES, pairs="gps", num_neighbors=7,
-                           max_keypoints=MAX_KEYPOINTS, device="cpu")
-    return {"images": images, "out": out, "rec": rec, "seconds": time.perf_counter() - t0}
+def run(caliterra_recon):
+    """One full reconstruction shared by the tests below (the expensive part; built once per
+    session in conftest, test_export reads the same one)."""
+    return caliterra_recon
 
 
 def test_end_to_end_registers_all_images_and_georegisters(run):
@@ -96,7 +85,7 @@ def test_rerun_skips_finished_stages(run, monkeypatch):
     monkeypatch.setattr(database, "import_features", fail)
     monkeypatch.setattr(mapping, "run_mapping", fail)
     first = json.loads((run["out"] / "report.json").read_text())["timings_s"]
-    rec = reconstruct.main(run["images"], run["out"], features=FEATURES, pairs="gps",
+    rec = reconstruct.run(run["images"], run["out"], features=FEATURES, pairs="gps",
                            num_neighbors=7, max_keypoints=MAX_KEYPOINTS, device="cpu")
     assert rec.num_reg_images() == len(SUBSET)
     again = json.loads((run["out"] / "report.json").read_text())
@@ -109,7 +98,7 @@ def test_rerun_skips_finished_stages(run, monkeypatch):
 
 def test_rerun_with_other_feature_settings_is_refused(run):
     with pytest.raises(UserError, match="--overwrite"):
-        reconstruct.main(run["images"], run["out"], features=FEATURES,
+        reconstruct.run(run["images"], run["out"], features=FEATURES,
                          max_keypoints=MAX_KEYPOINTS // 2)
 
 
@@ -124,7 +113,7 @@ def test_rerun_with_other_weights_is_refused(run, tmp_path):
     state["settings"]["feature_fingerprint"] = "drkf-n2048-x1-0123456789"
     (copy / "state.json").write_text(json.dumps(state))
     with pytest.raises(UserError, match="feature_fingerprint"):
-        reconstruct.main(run["images"], copy, features=FEATURES, max_keypoints=MAX_KEYPOINTS)
+        reconstruct.run(run["images"], copy, features=FEATURES, max_keypoints=MAX_KEYPOINTS)
 
 
 def test_map_command_rebuilds_model_from_database(run, tmp_path):
@@ -155,7 +144,7 @@ def test_images_without_gps_give_an_unregistered_model(tmp_path):
     for n in SUBSET[:5]:
         cv2.imwrite(str(images / n), cv2.imread(str(CALITERRA / n)))
     out = tmp_path / "out"
-    rec = reconstruct.main(images, out, features=FEATURES, pairs="gps",
+    rec = reconstruct.run(images, out, features=FEATURES, pairs="gps",
                            max_keypoints=1024, device="cpu")
     assert rec is not None and rec.num_reg_images() >= 4
     report = json.loads((out / "report.json").read_text())

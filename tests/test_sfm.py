@@ -101,7 +101,7 @@ def test_gps_tags_zero_missing_and_hemispheres():
     assert lon == pytest.approx(151.21)
     assert alt == -12.5
     assert exif.gps_from_tags({"GPSLatitude": [1.0, 0.0, 0.0],
-                               "GPSLongitude": [2.0, 0.0, 0.0]}) == (1.0, 2.0, 0.0)
+                               "GPSLongitude": [2.0, 0.0, 0.0]}) == (1.0, 2.0, None)
 
 
 # ---------------------------------------------------------------- geo-registration

@@ -48,6 +48,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-keypoints", type=int, default=4096)
     p.add_argument("--resize-max", type=int, default=1600)
     p.add_argument("--device", default="auto")
+    p.add_argument("--mapper-option", action="append", default=[], metavar="NAME=VALUE",
+                   help="a pycolmap IncrementalPipelineOptions field, e.g. "
+                        "mapper.init_min_num_inliers=50 (repeatable)")
     p.add_argument("--overwrite", action="store_true", help="redo every stage")
     _add_common(p)
     _add_vertical(p)
@@ -82,18 +85,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _reconstruct(args: argparse.Namespace) -> int:
     from . import reconstruct
 
-    rec = reconstruct.main(
-        args.images, args.output, features=args.features, pairs=args.pairs,
-        num_neighbors=args.num_neighbors, max_keypoints=args.max_keypoints,
-        resize_max=args.resize_max, device=args.device, use_priors=not args.no_priors,
-        verbose=args.verbose, overwrite=args.overwrite, camera_mode=args.camera_mode,
-        camera_model=args.camera_model, gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical)
+    conf = reconstruct.ReconstructConf(
+        features=args.features, pairs=args.pairs, num_neighbors=args.num_neighbors,
+        max_keypoints=args.max_keypoints, resize_max=args.resize_max or None, device=args.device,
+        use_priors=not args.no_priors, verbose=args.verbose, overwrite=args.overwrite,
+        camera_mode=args.camera_mode, camera_model=args.camera_model,
+        gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical,
+        mapper_options=_parse_options(args.mapper_option))
+    rec = reconstruct.main(conf, args.images, args.output)
     if rec is None:
         print("drkf-sfm reconstruct: no model could be built; see report.json")
         return 1
     print(f"{rec.num_reg_images()} images registered, {rec.num_points3D()} points -> "
           f"{args.output / 'sparse' / '0'}")
     return 0
+
+
+def _parse_options(items: list[str]) -> dict:
+    """``NAME=VALUE`` strings -> {name: value}, values read as JSON when they parse."""
+    import json
+
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise UserError(f"--mapper-option takes NAME=VALUE, not {item!r}")
+        try:
+            out[name] = json.loads(value)
+        except ValueError:
+            out[name] = value
+    return out
 
 
 def _import(args: argparse.Namespace) -> int:

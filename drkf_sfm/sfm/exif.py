@@ -119,10 +119,10 @@ def _dms(value: Any) -> float | None:
     return None
 
 
-def gps_from_tags(tags: dict[str, Any]) -> tuple[float, float, float] | None:
-    """(lat deg, lon deg, alt m) from parsed tags; None if missing, NaN or exactly (0, 0).
+def gps_from_tags(tags: dict[str, Any]) -> tuple[float, float, float | None] | None:
+    """(lat deg, lon deg, alt m or None) from parsed tags; None if missing, NaN or exactly (0, 0).
 
-    A missing altitude becomes 0 (it only enters with the weak vertical prior).
+    A missing altitude stays None; ``georef.fill_altitudes`` is the one rule that fills it.
     """
     lat, lon = _dms(tags.get("GPSLatitude")), _dms(tags.get("GPSLongitude"))
     if lat is None or lon is None or not (math.isfinite(lat) and math.isfinite(lon)):
@@ -133,15 +133,15 @@ def gps_from_tags(tags: dict[str, Any]) -> tuple[float, float, float] | None:
         lat = -lat
     if str(tags.get("GPSLongitudeRef", "E")).upper().startswith("W"):
         lon = -lon
-    alt = tags.get("GPSAltitude", 0.0)
-    alt = float(alt) if isinstance(alt, (int, float)) and math.isfinite(alt) else 0.0
+    alt = tags.get("GPSAltitude")
+    alt = float(alt) if isinstance(alt, (int, float)) and math.isfinite(alt) else None
     ref = tags.get("GPSAltitudeRef", 0)
-    if (ref[0] if isinstance(ref, list) and ref else ref) == 1:  # below sea level
+    if alt is not None and (ref[0] if isinstance(ref, list) and ref else ref) == 1:  # below sea level
         alt = -alt
     return (lat, lon, alt)
 
 
-def read_gps(path: str | Path) -> tuple[float, float, float] | None:
+def read_gps(path: str | Path) -> tuple[float, float, float | None] | None:
     """GPS (lat, lon, alt) of one image, or None when it has no usable fix."""
     return gps_from_tags(read_exif(path))
 
@@ -207,7 +207,8 @@ class CameraPrior:
         return (self.make, self.model, self.width, self.height)
 
 
-def camera_prior(path: str | Path, camera_model: str = "SIMPLE_RADIAL") -> CameraPrior:
+def camera_prior(path: str | Path, camera_model: str = "SIMPLE_RADIAL",
+                 tags: dict[str, Any] | None = None) -> CameraPrior:
     """Focal prior and size of one photo, rescaling stale EXIF focal for resized files.
 
     pycolmap infers the camera (file size + EXIF focal, its sensor database as a fallback);
@@ -218,7 +219,7 @@ def camera_prior(path: str | Path, camera_model: str = "SIMPLE_RADIAL") -> Camer
     opts = pycolmap.ImageReaderOptions(camera_model=camera_model)
     cam = pycolmap.infer_camera_from_image(str(path), opts)
     width, height = int(cam.width), int(cam.height)
-    tags = read_exif(path)
+    tags = read_exif(path) if tags is None else tags
     make, model = str(tags.get("Make", "")), str(tags.get("Model", ""))
     focal = float(cam.mean_focal_length())
     has_prior = bool(cam.has_prior_focal_length)

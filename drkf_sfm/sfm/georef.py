@@ -36,9 +36,18 @@ MIN_SPREAD_RATIO = 0.1
 MIN_SPREAD_M = 5.0
 
 
+def fill_altitudes(gps: Mapping[str, tuple[float, float, float | None] | None]
+                   ) -> dict[str, LLA | None]:
+    """The one rule for a fix without altitude: the median altitude of the fixes that have one
+    (0 when none has); the vertical prior is weak, and a photo far below its neighbours is not."""
+    known = [p[2] for p in gps.values() if p is not None and p[2] is not None]
+    fill = float(np.median(known)) if known else 0.0
+    return {n: None if p is None else (p[0], p[1], fill if p[2] is None else p[2]) for n, p in gps.items()}
+
+
 def enu_origin(gps: Mapping[str, LLA | None]) -> LLA | None:
     """Per-component median of the GPS positions (robust to a few wild fixes); None if no GPS."""
-    lla = np.array([p for p in gps.values() if p is not None], dtype=np.float64)
+    lla = np.array([p for p in fill_altitudes(gps).values() if p is not None], dtype=np.float64)
     if len(lla) == 0:
         return None
     lat, lon, alt = np.median(lla, axis=0)
@@ -52,6 +61,7 @@ def _transform() -> pycolmap.GPSTransform:
 
 def to_enu(gps: Mapping[str, LLA | None], origin: LLA) -> dict[str, np.ndarray]:
     """ENU position (3,) in metres of every image that has GPS."""
+    gps = fill_altitudes(gps)
     names = [n for n, p in gps.items() if p is not None]
     if not names:
         return {}

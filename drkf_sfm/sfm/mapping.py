@@ -5,11 +5,13 @@ from __future__ import annotations
 import logging
 import shutil
 from pathlib import Path
+from typing import Any, Mapping
 
 import pycolmap
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from ..errors import UserError
 from .database import set_colmap_verbosity
 
 logger = logging.getLogger(__name__)
@@ -26,6 +28,22 @@ def is_complete(model_dir: str | Path) -> bool:
         return pycolmap.Reconstruction(str(model_dir)).num_reg_images() > 0
     except (ValueError, RuntimeError):
         return False
+
+
+def set_options(target: Any, options: Mapping[str, Any]) -> Any:
+    """Set pycolmap option fields by name (``a.b`` for nested ones); an unknown name is a
+    ``UserError`` naming it, not a silent no-op."""
+    for key, value in options.items():
+        obj, *path = [target, *key.split(".")]
+        for part in path[:-1]:
+            obj = getattr(obj, part, None)
+        if obj is None or not hasattr(obj, path[-1]):
+            raise UserError(f"unknown mapper option {key!r} (see pycolmap.IncrementalPipelineOptions)")
+        try:
+            setattr(obj, path[-1], value)
+        except (TypeError, ValueError) as e:
+            raise UserError(f"mapper option {key}={value!r}: {e}") from None
+    return target
 
 
 def database_has_priors(database_path: str | Path) -> bool:
@@ -62,10 +80,12 @@ class _Progress:
 
 def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str | Path,
                 use_priors: bool = True, random_seed: int = 0, num_threads: int = 2,
-                verbose: bool = False) -> pycolmap.Reconstruction | None:
+                verbose: bool = False, options: Mapping[str, Any] | None = None
+                ) -> pycolmap.Reconstruction | None:
     """Incremental mapping; writes the largest model to ``model_dir`` and returns it.
 
-    With ``use_priors`` (and priors in the database) bundle adjustment adds the GPS position
+    ``options`` are set on ``pycolmap.IncrementalPipelineOptions`` by name (nested ones with
+    a dot: ``{"mapper.init_min_num_inliers": 50}``). With ``use_priors`` (and priors in the database) bundle adjustment adds the GPS position
     priors with a robust loss, and the model comes out in their (ENU) frame. Returns None
     when nothing could be reconstructed. Other models are left in ``model_dir/../models``.
     """
@@ -75,15 +95,16 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     use_priors = use_priors and database_has_priors(database_path)
-    options = pycolmap.IncrementalPipelineOptions(
+    pipeline = pycolmap.IncrementalPipelineOptions(
         num_threads=num_threads, random_seed=random_seed,
         use_prior_position=use_priors,
         use_robust_loss_on_prior_position=use_priors)
+    set_options(pipeline, options or {})
     with pycolmap.Database.open(str(database_path)) as db:
         num_images = db.num_images()
     with _Progress(num_images) as progress, logging_redirect_tqdm():
         models = pycolmap.incremental_mapping(
-            str(database_path), str(image_dir), str(work), options=options,
+            str(database_path), str(image_dir), str(work), options=pipeline,
             initial_image_pair_callback=progress.initial_pair,
             next_image_callback=progress.next_image)
     if not models:

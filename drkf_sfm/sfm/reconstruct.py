@@ -1,25 +1,26 @@
 """``drkf-sfm reconstruct``: a folder of drone photos -> a geo-registered COLMAP model.
 
 Stages (each a call into its own module): extract -> pairs -> match -> import -> map ->
-georef -> report, all into one output folder::
+georef -> report -> exports, all into one output folder (docs/outputs.md)::
 
     OUT/features.h5 pairs.txt matches.h5 database.db sparse/0/ points.ply report.json
-        overview.png state.json .lock
+        overview.png state.json .lock ...
 
-A re-run of the same command continues where the last one stopped: extraction and matching
-resume inside their HDF5 files, and ``state.json`` records what each finished stage was made
-from, so a stage whose inputs did not change is skipped.
+Python: ``main(ReconstructConf(features="sift"), image_dir, output_dir)`` (every setting of the
+command line is a field), or ``run(image_dir, output_dir, features="sift")``. A re-run continues
+where the last one stopped: extraction and matching resume inside their HDF5 files, and
+``state.json`` (``sfm.stages``) records what each finished stage was made from, so a stage
+whose inputs did not change is skipped. EXIF is read once, into a ``Survey``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import json
+import dataclasses
 import logging
 import os
 import shutil
-import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
@@ -29,13 +30,12 @@ import pycolmap
 from .. import export
 from ..errors import UserError
 from ..features import h5io
-from . import database, exif, georef, mapping, report
+from . import database, georef, mapping, report
+from .stages import Stages, digest, file_digest
+from .survey import Survey
 
 logger = logging.getLogger(__name__)
 
-PAIR_STRATEGIES = ("gps", "exhaustive", "sequential")
-# Without GPS, exhaustive pairs up to this many images, sequential pairs beyond.
-MAX_EXHAUSTIVE = 60
 # RANSAC inlier threshold (m) for the Sim3 to GPS: ~3x the horizontal GPS error.
 GEOREF_MAX_ERROR = 15.0
 
@@ -43,6 +43,40 @@ GEOREF_MAX_ERROR = 15.0
 # fingerprint covers new weights (an upgraded package) and library versions, which the conf
 # name alone does not.
 _FEATURE_SETTINGS = ("features", "feature_fingerprint", "max_keypoints", "resize_max")
+
+
+@dataclass
+class ReconstructConf:
+    """Every setting of ``drkf-sfm reconstruct`` (the command-line defaults)."""
+
+    features: str | dict = "drkf"  # a name from features.confs, a .pt path or a conf dict
+    max_keypoints: int = 4096
+    resize_max: int | None = 1600
+    matcher: str | dict = "mutual-nn"  # a name from matching.confs or a conf dict
+    pairs: str = "gps"  # gps | exhaustive | sequential
+    num_neighbors: int = 20
+    use_priors: bool = True
+    gps_std: tuple[float, float] = database.DEFAULT_GPS_STD
+    camera_mode: str = "per-camera"
+    camera_model: str = database.DEFAULT_CAMERA_MODEL
+    georef_vertical: str = "auto"
+    # passed on to pycolmap.IncrementalPipelineOptions (e.g. {"min_num_matches": 10})
+    mapper_options: dict = field(default_factory=dict)
+    device: str = "auto"
+    verbose: bool = False
+    overwrite: bool = False
+
+    def check(self) -> None:
+        from ..matching.pairs import STRATEGIES
+
+        if self.georef_vertical not in georef.VERTICAL_MODES:
+            raise UserError(f"vertical mode must be one of {', '.join(georef.VERTICAL_MODES)}")
+        if self.pairs not in STRATEGIES:
+            raise UserError(f"--pairs must be one of {', '.join(STRATEGIES)}, not {self.pairs!r}")
+        if self.camera_mode not in database.CAMERA_MODES:
+            raise UserError(f"camera mode must be one of {', '.join(database.CAMERA_MODES)}")
+        if self.camera_model not in database.CAMERA_MODELS:
+            raise UserError(f"camera model must be one of {', '.join(database.CAMERA_MODELS)}")
 
 
 @contextlib.contextmanager
@@ -107,84 +141,31 @@ def image_names(image_dir: str | Path) -> list[str]:
     return sorted(names)
 
 
-def _digest(*parts: Any) -> str:
-    return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def _file_digest(path: Path) -> str:
-    return hashlib.sha1(path.read_bytes()).hexdigest() if path.is_file() else ""
-
-
-class _State:
-    """``state.json``: for each finished stage, a digest of what it was made from."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        try:
-            self.data: dict[str, Any] = json.loads(path.read_text())
-        except (OSError, ValueError):
-            self.data = {}
-
-    def done(self, stage: str, digest: str) -> bool:
-        return self.data.get(stage) == digest
-
-    def mark(self, stage: str, digest: str) -> None:
-        self.data[stage] = digest
-        report.write_json(self.path, self.data)
-
-    def forget(self, *stages: str) -> None:
-        for s in stages:
-            self.data.pop(s, None)
-        report.write_json(self.path, self.data)
-
-
-class _Timer:
-    """Seconds per stage. With a ``_State``, times are kept in state.json, so a resumed run
-    still reports what each stage it skipped took when it ran."""
-
-    def __init__(self, state: _State | None = None) -> None:
-        self.timings: dict[str, Any] = {}
-        self.resumed: list[str] = []
-        self.state = state
-
-    @contextlib.contextmanager
-    def stage(self, name: str) -> Iterator[None]:
-        t0 = time.perf_counter()
-        yield
-        self.timings[name] = round(time.perf_counter() - t0, 2)
-        if self.state is not None:  # written to disk with the stage's mark()
-            self.state.data.setdefault("timings_s", {})[name] = self.timings[name]
-
-    def skip(self, name: str) -> None:
-        recorded = self.state.data.get("timings_s", {}) if self.state is not None else {}
-        self.timings[name] = recorded.get(name)
-        self.resumed.append(name)
-        logger.info("[%s] already done, skipped", name)
-
-
 def map_and_register(database_path: str | Path, image_dir: str | Path, output_dir: str | Path,
                      gps: Mapping[str, georef.LLA | None], use_priors: bool = True,
                      verbose: bool = False, skip_mapping: bool = False,
                      max_error: float = GEOREF_MAX_ERROR, vertical: str = "auto",
-                     timer: _Timer | None = None,
-                     settings: Mapping[str, Any] | None = None
+                     stages: Stages | None = None,
+                     settings: Mapping[str, Any] | None = None,
+                     mapper_options: Mapping[str, Any] | None = None
                      ) -> pycolmap.Reconstruction | None:
     """Map (unless ``skip_mapping`` and a model exists), geo-register, write the report."""
     output_dir = Path(output_dir)
     model_dir = output_dir / "sparse" / "0"
-    timer = timer or _Timer()
+    timer = stages or Stages(output_dir)
     if skip_mapping and mapping.is_complete(model_dir):
         timer.skip("map")
         rec: pycolmap.Reconstruction | None = pycolmap.Reconstruction(str(model_dir))
     else:
         logger.info("[map] incremental mapping%s", " with GPS priors" if use_priors else "")
-        with timer.stage("map"):
+        with timer.timed("map"):
             rec = mapping.run_mapping(database_path, image_dir, model_dir,
-                                      use_priors=use_priors, verbose=verbose)
+                                      use_priors=use_priors, verbose=verbose,
+                                      options=mapper_options)
 
     geo = None
     if rec is not None and any(p is not None for p in gps.values()):
-        with timer.stage("georef"):
+        with timer.timed("georef"):
             geo = georef.georegister(rec, gps, max_error=max_error, vertical=vertical)
         if geo.registered:
             mapping.write_model(rec, model_dir)
@@ -202,7 +183,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         geo = georef.GeoResult(None, False, "no image has GPS")
         logger.warning("No image has GPS: the model is in an arbitrary frame and scale.")
 
-    with timer.stage("report"):
+    with timer.timed("report"):
         report.write_figures(rec, geo, output_dir)
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
     report.write_json(output_dir / "report.json", rep)
@@ -211,157 +192,166 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     return rec
 
 
-def main(image_dir: str | Path, output_dir: str | Path, features: str = "drkf",
-         pairs: str = "gps", num_neighbors: int = 20, max_keypoints: int = 4096,
-         resize_max: int = 1600, device: str = "auto", use_priors: bool = True,
-         verbose: bool = False, overwrite: bool = False, camera_mode: str = "per-camera",
-         camera_model: str = database.DEFAULT_CAMERA_MODEL,
-         gps_std: tuple[float, float] = database.DEFAULT_GPS_STD,
-         georef_vertical: str = "auto") -> pycolmap.Reconstruction | None:
+def main(conf: ReconstructConf, image_dir: str | Path, output_dir: str | Path
+         ) -> pycolmap.Reconstruction | None:
     """Run the whole pipeline; returns the (geo-registered) model, or None if mapping failed.
 
     Images without GPS make the run fall back to exhaustive (or, for many images, sequential)
-    pairs and an unregistered model without priors. ``georef_vertical`` is passed to
-    ``georef.georegister`` (``auto`` levels nadir surveys instead of trusting GPS altitude).
+    pairs and an unregistered model without priors.
     """
-    if georef_vertical not in georef.VERTICAL_MODES:
-        raise UserError(f"vertical mode must be one of {', '.join(georef.VERTICAL_MODES)}")
-    if pairs not in PAIR_STRATEGIES:
-        raise UserError(f"--pairs must be one of {', '.join(PAIR_STRATEGIES)}, not {pairs!r}")
+    conf.check()
     image_dir = Path(image_dir)
     names = image_names(image_dir)
     output_dir = prepare_output(output_dir)
     with output_lock(output_dir):
-        return _run(image_dir, output_dir, names, features, pairs, num_neighbors,
-                    max_keypoints, resize_max, device, use_priors, verbose, overwrite,
-                    camera_mode, camera_model, gps_std, georef_vertical)
+        return _Run(conf, image_dir, output_dir, names).run()
 
 
-def _run(image_dir: Path, out: Path, names: list[str], features: str, pairs: str,
-         num_neighbors: int, max_keypoints: int, resize_max: int, device: str,
-         use_priors: bool, verbose: bool, overwrite: bool, camera_mode: str,
-         camera_model: str, gps_std: tuple[float, float], georef_vertical: str
-         ) -> pycolmap.Reconstruction | None:
-    from ..features import extract
-    from ..features.extractors import fingerprint_of
-    from ..matching import match as matcher
-    from ..matching import pairs as pairs_mod
+def run(image_dir: str | Path, output_dir: str | Path, **settings) -> pycolmap.Reconstruction | None:
+    """``main(ReconstructConf(**settings), image_dir, output_dir)``."""
+    known = {f.name for f in dataclasses.fields(ReconstructConf)}
+    unknown = set(settings) - known
+    if unknown:
+        raise TypeError(f"unknown reconstruct settings {sorted(unknown)}")
+    if "gps_std" in settings:
+        settings["gps_std"] = tuple(settings["gps_std"])
+    return main(ReconstructConf(**settings), image_dir, output_dir)
 
-    feature_path, pairs_path = out / "features.h5", out / "pairs.txt"
-    match_path, db_path = out / "matches.h5", out / "database.db"
-    state = _State(out / "state.json")
-    settings = {"features": features, "feature_fingerprint": fingerprint_of(features, max_keypoints),
-                "max_keypoints": max_keypoints, "resize_max": resize_max, "pairs": pairs,
-                "num_neighbors": num_neighbors, "use_priors": use_priors, "camera_mode": camera_mode,
-                "camera_model": camera_model,
-                "gps_std_m": list(gps_std), "georef_vertical": georef_vertical}
-    if overwrite:
-        for p in (pairs_path, db_path, out / "state.json"):
-            p.unlink(missing_ok=True)
-        shutil.rmtree(out / "sparse", ignore_errors=True)
-        state = _State(out / "state.json")
-    old = state.data.get("settings", {})
-    changed = [k for k in _FEATURE_SETTINGS if k in old and old[k] != settings[k]]
-    if changed and feature_path.exists():
-        raise UserError(f"{out} holds features made with other settings ("
-                        + ", ".join(f"{k}={old[k]}" for k in changed)
-                        + "); pass --overwrite or choose another --output")
-    state.data["settings"] = settings
-    timer = _Timer(state)
 
-    # 1. features. Unreadable or too small photos are skipped there with a warning each.
-    key = _digest(names, settings["features"], settings["feature_fingerprint"], max_keypoints,
-                  resize_max)
-    if state.done("extract", key) and feature_path.is_file():
-        timer.skip("extract")
-    else:
-        logger.info("[extract] %s features of %d images", features, len(names))
-        with timer.stage("extract"):
-            extract.main(features, image_dir, feature_path, image_list=names,
-                         resize_max=resize_max, max_keypoints=max_keypoints, device=device,
-                         overwrite=overwrite)
-        state.mark("extract", key)
-    # Later stages only see photos with features: one broken file must neither stop the run
-    # nor (having no GPS) switch hundreds of photos to exhaustive pairs.
-    have = set(h5io.list_names(feature_path))
-    usable = [n for n in names if n in have]
-    if len(usable) < len(names):
-        logger.warning("%d of %d images have no features and are left out (e.g. %s)",
-                       len(names) - len(usable), len(names),
-                       next(n for n in names if n not in have))
-    if len(usable) < 2:
-        raise UserError(f"only {len(usable)} of {len(names)} images in {image_dir} could be "
-                        "read; a reconstruction needs at least 2")
+class _Run:
+    """One reconstruct run: the stages in order, each skipped when its inputs are unchanged."""
 
-    # GPS decides the pairing and whether priors and geo-registration are possible.
-    gps = {n: exif.read_gps(image_dir / n) if n in have else None for n in names}
-    with_gps = [n for n in usable if gps[n] is not None]
-    if len(with_gps) < len(usable):
-        logger.warning("%d of %d images have no GPS in EXIF%s", len(usable) - len(with_gps),
-                       len(usable), " (e.g. %s)" % next(n for n in usable if gps[n] is None))
-    # With GPS on at least two photos the GPS strategy pairs the others itself
-    # (pairs.from_gps: exhaustively or sequentially), so one photo without a fix costs little.
-    if pairs == "gps" and len(with_gps) < 2:
-        pairs = "exhaustive" if len(usable) <= MAX_EXHAUSTIVE else "sequential"
-        logger.warning("Falling back to %s pairs.", pairs)
-    priors = use_priors and len(with_gps) >= 3
-    if priors:
-        origin = georef.enu_origin(gps)
-        assert origin is not None
-        enu = georef.to_enu(gps, origin)
-        reason = georef.degenerate_reason(np.array(list(enu.values())))
-        if reason:
-            logger.warning("Mapping without GPS priors: %s.", reason)
-            priors = False
-    elif use_priors and with_gps:
-        logger.warning("Fewer than 3 images with GPS: no priors, no geo-registration.")
+    def __init__(self, conf: ReconstructConf, image_dir: Path, out: Path, names: list[str]):
+        from ..features.extractors import fingerprint_of
 
-    # 2. pairs
-    key = _digest(usable, pairs, num_neighbors)
-    if state.done("pairs", key) and pairs_path.is_file():
-        timer.skip("pairs")
-    else:
-        logger.info("[pairs] %s pairs", pairs)
-        with timer.stage("pairs"):
-            pairs_mod.main(image_dir, pairs_path, strategy=pairs, num_neighbors=num_neighbors,
-                           image_list=usable, gps=gps)
-        state.mark("pairs", key)
+        self.conf, self.image_dir, self.out, self.names = conf, image_dir, out, names
+        self.paths = {k: out / f for k, f in (("features", "features.h5"), ("pairs", "pairs.txt"),
+                                               ("matches", "matches.h5"), ("database", "database.db"))}
+        features = conf.features if isinstance(conf.features, str) else conf.features["output"]
+        self.settings = {"features": features,
+                         "feature_fingerprint": fingerprint_of(
+                             conf.features if isinstance(conf.features, str) else conf.features["model"],
+                             conf.max_keypoints),
+                         "max_keypoints": conf.max_keypoints, "resize_max": conf.resize_max,
+                         "matcher": conf.matcher if isinstance(conf.matcher, str) else conf.matcher.get("output"),
+                         "pairs": conf.pairs, "num_neighbors": conf.num_neighbors,
+                         "use_priors": conf.use_priors, "camera_mode": conf.camera_mode,
+                         "camera_model": conf.camera_model, "gps_std_m": list(conf.gps_std),
+                         "georef_vertical": conf.georef_vertical,
+                         "mapper_options": dict(conf.mapper_options)}
+        if conf.overwrite:
+            for p in (self.paths["pairs"], self.paths["database"]):
+                p.unlink(missing_ok=True)
+            shutil.rmtree(out / "sparse", ignore_errors=True)
+        self.stages = Stages(out, self.settings)
+        if conf.overwrite:
+            self.stages.reset()
+        old = self.stages.previous_settings
+        changed = [k for k in _FEATURE_SETTINGS if k in old and old[k] != self.settings[k]]
+        if changed and self.paths["features"].exists():
+            raise UserError(f"{out} holds features made with other settings ("
+                            + ", ".join(f"{k}={old[k]}" for k in changed)
+                            + "); pass --overwrite or choose another --output")
 
-    # 3. matches
-    key = _digest(state.data["extract"], _file_digest(pairs_path))
-    if state.done("match", key) and match_path.is_file():
-        timer.skip("match")
-    else:
-        logger.info("[match] %d pairs", len(pairs_mod.read_pairs(pairs_path)))
-        with timer.stage("match"):
-            matcher.main("mutual-nn", pairs_path, feature_path, match_path, device=device,
-                         overwrite=overwrite)
-        state.mark("match", key)
+    def run(self) -> pycolmap.Reconstruction | None:
+        everyone = Survey.load(self.image_dir, self.names)
+        usable = self.extract()
+        survey = everyone.subset(usable)
+        pairs, priors = self.plan(survey)
+        self.pair(usable, survey, pairs)
+        self.match()
+        self.import_(survey, priors)
+        key = digest(self.stages.key("import"), priors, self.conf.mapper_options)
+        skip = self.stages.done("map", key)
+        if not skip:
+            self.stages.forget("map")
+        gps = {n: survey.gps.get(n) for n in self.names}  # photos without features: no fix
+        rec = map_and_register(self.paths["database"], self.image_dir, self.out, gps,
+                               use_priors=priors, verbose=self.conf.verbose,
+                               skip_mapping=skip, vertical=self.conf.georef_vertical,
+                               stages=self.stages, settings=self.settings,
+                               mapper_options=self.conf.mapper_options)
+        if rec is not None:
+            self.stages.mark("map", key)
+        return rec
 
-    # 4. COLMAP database
-    # SIMPLE_RADIAL (the default before OPENCV) keeps its old key, so databases made then resume
-    key = _digest(state.data["match"], camera_mode, list(gps_std) if priors else None,
-                  *([camera_model] if camera_model != "SIMPLE_RADIAL" else []))
-    if state.done("import", key) and db_path.is_file():
-        timer.skip("import")
-    else:
-        state.forget("import", "map")
-        logger.info("[import] COLMAP database%s", " with GPS priors" if priors else "")
-        with timer.stage("import"):
-            database.import_features(image_dir, db_path, feature_path, match_path, pairs_path,
-                                     camera_mode=camera_mode, camera_model=camera_model,
-                                     gps_std=gps_std if priors else None, gps=gps,
-                                     verbose=verbose)
-        state.mark("import", key)
+    def extract(self) -> list[str]:
+        """Features of every photo; returns the photos that have them."""
+        from ..features import extract
 
-    # 5-7. map, geo-register, report
-    key = _digest(state.data["import"], priors)
-    skip = state.done("map", key)
-    if not skip:
-        state.forget("map")
-    rec = map_and_register(db_path, image_dir, out, gps, use_priors=priors, verbose=verbose,
-                           skip_mapping=skip, vertical=georef_vertical, timer=timer,
-                           settings=settings)
-    if rec is not None:
-        state.mark("map", key)
-    return rec
+        c, path = self.conf, self.paths["features"]
+        key = digest(self.names, self.settings["features"], self.settings["feature_fingerprint"],
+                     c.max_keypoints, c.resize_max)
+        self.stages.run("extract", key, lambda: extract.main(
+            c.features, self.image_dir, path, image_list=self.names, resize_max=c.resize_max,
+            max_keypoints=c.max_keypoints, device=c.device, overwrite=c.overwrite),
+            outputs=[path], message=f"features of {len(self.names)} images")
+        # Later stages only see photos with features: one broken file must neither stop the
+        # run nor (having no GPS) switch hundreds of photos to exhaustive pairs.
+        have = set(h5io.list_names(path))
+        usable = [n for n in self.names if n in have]
+        if len(usable) < len(self.names):
+            logger.warning("%d of %d images have no features and are left out (e.g. %s)",
+                           len(self.names) - len(usable), len(self.names),
+                           next(n for n in self.names if n not in have))
+        if len(usable) < 2:
+            raise UserError(f"only {len(usable)} of {len(self.names)} images in {self.image_dir} "
+                            "could be read; a reconstruction needs at least 2")
+        return usable
+
+    def plan(self, survey: Survey) -> tuple[str, bool]:
+        """The pair strategy and whether GPS priors are used, from what GPS the photos have."""
+        from ..matching.pairs import EXHAUSTIVE_FALLBACK_MAX
+
+        c, usable, with_gps = self.conf, survey.names, survey.with_gps
+        if len(with_gps) < len(usable):
+            logger.warning("%d of %d images have no GPS in EXIF%s", len(usable) - len(with_gps),
+                           len(usable), " (e.g. %s)" % next(n for n in usable if n not in set(with_gps)))
+        pairs = c.pairs
+        # With GPS on at least two photos the GPS strategy pairs the others itself
+        # (pairs.from_gps: exhaustively or sequentially), so one photo without a fix costs little.
+        if pairs == "gps" and len(with_gps) < 2:
+            pairs = "exhaustive" if len(usable) <= EXHAUSTIVE_FALLBACK_MAX else "sequential"
+            logger.warning("Falling back to %s pairs.", pairs)
+        priors = c.use_priors and len(with_gps) >= 3
+        if priors:
+            reason = georef.degenerate_reason(np.array(list(survey.enu.values())))
+            if reason:
+                logger.warning("Mapping without GPS priors: %s.", reason)
+                priors = False
+        elif c.use_priors and with_gps:
+            logger.warning("Fewer than 3 images with GPS: no priors, no geo-registration.")
+        return pairs, priors
+
+    def pair(self, usable: list[str], survey: Survey, strategy: str) -> None:
+        from ..matching import pairs as pairs_mod
+
+        key = digest(usable, strategy, self.conf.num_neighbors)
+        self.stages.run("pairs", key, lambda: pairs_mod.main(
+            self.image_dir, self.paths["pairs"], strategy=strategy,
+            num_neighbors=self.conf.num_neighbors, image_list=usable, gps=survey.gps),
+            outputs=[self.paths["pairs"]], message=f"{strategy} pairs")
+
+    def match(self) -> None:
+        from ..matching import match as matcher
+        from ..matching.pairs import read_pairs
+
+        key = digest(self.stages.key("extract"), file_digest(self.paths["pairs"]), self.settings["matcher"])
+        self.stages.run("match", key, lambda: matcher.main(
+            self.conf.matcher, self.paths["pairs"], self.paths["features"], self.paths["matches"],
+            device=self.conf.device, overwrite=self.conf.overwrite),
+            outputs=[self.paths["matches"]],
+            message=f"{len(read_pairs(self.paths['pairs']))} pairs")
+
+    def import_(self, survey: Survey, priors: bool) -> None:
+        c = self.conf
+        key = digest(self.stages.key("match"), c.camera_mode, list(c.gps_std) if priors else None,
+                     c.camera_model)
+        if not self.stages.done("import", key, [self.paths["database"]]):
+            self.stages.forget("map")
+        self.stages.run("import", key, lambda: database.import_features(
+            self.image_dir, self.paths["database"], self.paths["features"], self.paths["matches"],
+            self.paths["pairs"], camera_mode=c.camera_mode, camera_model=c.camera_model,
+            gps_std=c.gps_std if priors else None, survey=survey, verbose=c.verbose),
+            outputs=[self.paths["database"]],
+            message="COLMAP database" + (" with GPS priors" if priors else ""))
