@@ -9,8 +9,11 @@ verified by pycolmap, and each image with GPS gets a position prior in the local
 from __future__ import annotations
 
 import logging
+import os
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from types import MappingProxyType
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -21,6 +24,7 @@ from ..errors import UserError
 from ..features import h5io
 from ..matching.pairs import read_pairs
 from . import exif, georef
+from .survey import Survey
 
 logger = logging.getLogger(__name__)
 
@@ -75,8 +79,9 @@ def import_features(image_dir: str | Path, database_path: str | Path,
                     gps_std: tuple[float, float] | None = DEFAULT_GPS_STD,
                     camera_model: str = DEFAULT_CAMERA_MODEL,
                     gps: Mapping[str, georef.LLA | None] | None = None,
+                    survey: "Survey | None" = None,
                     min_match_score: float | None = None,
-                    num_threads: int = 2, verbose: bool = False) -> Path:
+                    num_threads: int | None = None, verbose: bool = False) -> Path:
     """Build a new COLMAP database from feature/match files and verify the matches.
 
     Args:
@@ -89,7 +94,8 @@ def import_features(image_dir: str | Path, database_path: str | Path,
         camera_model: a COLMAP camera model of ``CAMERA_MODELS``; distortion starts at zero.
         gps_std: (horizontal, vertical) GPS standard deviation in metres for the pose
             priors; None writes no priors.
-        gps: GPS (lat, lon, alt) per image name; read from EXIF when None.
+        gps: GPS (lat, lon, alt) per image name; from ``survey`` or EXIF when None.
+        survey: the run's ``Survey`` (EXIF read once); read from the photos when None.
         min_match_score: drop matches whose score is not above this.
     Returns:
         ``database_path``.
@@ -113,13 +119,16 @@ def import_features(image_dir: str | Path, database_path: str | Path,
     if not names:
         raise UserError(f"{feature_path} holds no features")
 
-    priors = _camera_priors(image_dir, names, feature_path, camera_model)
+    if survey is None:
+        survey = Survey.load(image_dir, names)
+    priors = _check_sizes(survey.subset([n for n in names if n in survey.photos]).camera_priors(),
+                          feature_path)
     names = [n for n in names if n in priors]
     if not names:
         raise UserError(f"none of the images of {feature_path} can be imported")
     group = _group_cameras(priors, camera_mode)
     if gps is None:
-        gps = {n: exif.read_gps(image_dir / n) for n in names}
+        gps = survey.gps
     origin = georef.enu_origin({n: gps.get(n) for n in names})
     gps_enu = georef.to_enu({n: gps.get(n) for n in names}, origin) if origin else {}
 
@@ -193,23 +202,17 @@ def import_features(image_dir: str | Path, database_path: str | Path,
     return database_path
 
 
-def _camera_priors(image_dir: Path, names: Sequence[str], feature_path: str | Path,
-                   camera_model: str) -> dict[str, exif.CameraPrior]:
-    """EXIF camera priors of the images whose COLMAP size is the size features were made at.
+def _check_sizes(priors: Mapping[str, exif.CameraPrior], feature_path: str | Path
+                 ) -> dict[str, exif.CameraPrior]:
+    """The camera priors of the images whose COLMAP size is the size features were made at.
 
     Extraction and COLMAP both use the raw (EXIF-orientation-ignored) pixel grid; an image
-    that pycolmap cannot read, or reads with another size (e.g. a file replaced after
-    extraction), is left out with a warning rather than imported with misplaced keypoints.
+    that pycolmap reads with another size (e.g. a file replaced after extraction) is left out
+    with a warning rather than imported with misplaced keypoints.
     """
     out: dict[str, exif.CameraPrior] = {}
     with h5io.open_input(Path(feature_path)) as f:
-        for n in names:
-            try:
-                p = exif.camera_prior(image_dir / n, camera_model)
-            except (ValueError, RuntimeError) as e:
-                logger.warning("warning: skipping %s: COLMAP cannot read it (%s)", n,
-                               str(e).splitlines()[0][:120])
-                continue
+        for n, p in priors.items():
             size = f[n]["image_size"][()] if "image_size" in f[n] else None
             if size is not None and (p.width, p.height) != (int(size[0]), int(size[1])):
                 logger.warning("warning: skipping %s: COLMAP reads it as %dx%d but its features "
@@ -239,21 +242,78 @@ def _unique_pairs(pairs: Sequence[tuple[str, str]], names: set[str]) -> list[tup
     return out
 
 
-def verify(database_path: str | Path, num_threads: int = 2, random_seed: int = 0) -> None:
-    """Geometric verification (pycolmap's RANSAC for F/E/H) of every matched pair."""
+# RANSAC for learned matches, as hloc: more trials than COLMAP's 10,000 default, since mutual-NN
+# matches of learned features have lower inlier ratios than ratio-tested SIFT.
+VERIFY_OPTIONS = MappingProxyType({"max_num_trials": 20000, "min_inlier_ratio": 0.1,
+                                   "confidence": 0.999, "dyn_num_trials_multiplier": 3.0})
+
+
+def two_view_options(random_seed: int = 0, **ransac: float) -> pycolmap.TwoViewGeometryOptions:
+    """pycolmap's two-view options with ``VERIFY_OPTIONS`` updated by ``ransac`` (RANSACOptions
+    fields, e.g. ``max_num_trials=5000``)."""
     tvg = pycolmap.TwoViewGeometryOptions()
     tvg.ransac.random_seed = random_seed
-    tvg.ransac.max_num_trials = 20000   # as hloc: learned matches have lower inlier ratios
-    tvg.ransac.min_inlier_ratio = 0.1
-    pycolmap.geometric_verification(
-        str(database_path),
-        verifier_options=pycolmap.GeometricVerifierOptions(num_threads=num_threads),
-        pairing_options=pycolmap.ExistingMatchedPairingOptions(),
-        two_view_geometry_options=tvg)
+    for key, value in {**VERIFY_OPTIONS, **ransac}.items():
+        if not hasattr(tvg.ransac, key):
+            raise UserError(f"unknown RANSAC option {key!r}")
+        setattr(tvg.ransac, key, type(getattr(tvg.ransac, key))(value))
+    return tvg
+
+
+def cpu_count() -> int:
+    """CPU cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def verify(database_path: str | Path, num_threads: int | None = None, random_seed: int = 0,
+           progress: bool = True, **ransac: float) -> tuple[int, int]:
+    """Geometric verification (pycolmap's RANSAC for E/F/H) of every matched pair.
+
+    The same per-pair estimate as ``pycolmap.geometric_verification`` (seeded, so the same
+    result), run from a thread pool of ``num_threads`` (default: all cores) so that progress
+    can be shown: a bar with pairs verified and the time left. Each unordered pair is verified
+    once (the database holds one row per pair). Returns (verified pairs, inlier matches).
+    """
+    tvg = two_view_options(random_seed, **ransac)
+    threads = num_threads or cpu_count()
     with pycolmap.Database.open(str(database_path)) as db:
-        # num_verified_image_pairs() also counts pairs whose verification failed: count the
-        # pairs that kept at least COLMAP's minimum of inliers instead.
-        _, geometries = db.read_two_view_geometries()
-        ok = sum(1 for g in geometries if len(g.inlier_matches) >= tvg.min_num_inliers)
-        logger.info("Verification: %d of %d pairs verified, %d inlier matches",
-                    ok, db.num_matched_image_pairs(), db.num_inlier_matches())
+        images = {im.image_id: im for im in db.read_all_images()}
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        points = {i: np.asarray(db.read_keypoints(i)[:, :2], np.float64) for i in images}
+        pair_ids, all_matches = db.read_all_matches()
+    jobs = [(*pycolmap.pair_id_to_image_pair(p), m) for p, m in zip(pair_ids, all_matches)]
+
+    def estimate(job):
+        i1, i2, m = job
+        if len(m) < tvg.min_num_inliers:
+            return None
+        return pycolmap.estimate_two_view_geometry(
+            cameras[images[i1].camera_id], points[i1], cameras[images[i2].camera_id],
+            points[i2], np.ascontiguousarray(m, np.uint32), tvg)
+
+    verified = inliers = 0
+    with pycolmap.Database.open(str(database_path)) as db, pycolmap.DatabaseTransaction(db), \
+            ThreadPoolExecutor(threads) as pool:
+        results = pool.map(estimate, jobs)  # in order: the database is written in pair order
+        try:
+            for (i1, i2, m), geom in tqdm(zip(jobs, results), total=len(jobs), desc="verify",
+                                          unit="pair", disable=not progress or not jobs):
+                # As COLMAP's verifier: too few matches or inliers leave an empty geometry.
+                if geom is None or len(geom.inlier_matches) < tvg.min_num_inliers:
+                    geom = pycolmap.TwoViewGeometry()
+                    if len(m) < tvg.min_num_inliers:
+                        db.delete_matches(i1, i2)
+                        db.write_matches(i1, i2, np.zeros((0, 2), np.uint32))
+                else:
+                    verified += 1
+                    inliers += len(geom.inlier_matches)
+                db.write_two_view_geometry(i1, i2, geom)
+        except BaseException:  # Ctrl-C: drop the queued pairs, let the running ones end
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+    logger.info("Verification: %d of %d pairs verified, %d inlier matches (%d threads)",
+                verified, len(jobs), inliers, threads)
+    return verified, inliers
