@@ -10,7 +10,6 @@ order given, without duplicates or self-pairs.
 from __future__ import annotations
 
 import logging
-import math
 import re
 import shlex
 from pathlib import Path
@@ -48,26 +47,16 @@ def sequential(names: list[str], overlap: int = 10) -> list[Pair]:
 
 
 def read_gps(image_dir: Path, names: list[str]) -> dict[str, tuple[float, float, float | None] | None]:
-    """EXIF GPS of each image as (latitude deg, longitude deg, altitude m or None), or None.
+    """EXIF GPS of each image as (latitude deg, longitude deg, altitude m or None), or None
+    (``sfm.exif.read_gps``, the reader every stage uses; ``sfm.survey`` reads it once per run)."""
+    from ..sfm.exif import read_gps as read_one
 
-    Uses COLMAP's own EXIF reader (``pycolmap.Bitmap``), the code ``import_images`` uses to
-    write WGS84 pose priors, so pairs and priors agree. It decodes the image too (~40 ms for
-    2 MP), which keeps the project free of a separate EXIF dependency.
-    """
-    import pycolmap
-
-    out: dict[str, tuple[float, float, float | None] | None] = {}
+    out = {}
     for name in names:
         path = Path(image_dir) / name
-        bitmap = pycolmap.Bitmap.read(str(path), False) if path.is_file() else None
-        if bitmap is None:
+        if not path.is_file():
             logger.warning(f"warning: cannot read {name} for its GPS position")
-            out[name] = None
-            continue
-        lat, lon, alt = bitmap.exif_latitude(), bitmap.exif_longitude(), bitmap.exif_altitude()
-        ok = lat is not None and lon is not None and math.isfinite(lat) and math.isfinite(lon)
-        ok = ok and not (lat == 0.0 and lon == 0.0)  # cameras without a fix write zeros
-        out[name] = (float(lat), float(lon), None if alt is None else float(alt)) if ok else None
+        out[name] = read_one(path) if path.is_file() else None
     return out
 
 
