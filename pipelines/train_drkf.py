@@ -13,8 +13,8 @@ init) and ``rkf-sum`` (the paper's sum). Every stage resumes from its checkpoint
 the same command continues an interrupted recipe; ``--only NAME`` runs one stage (to run several
 at once).
 
-``--ship`` copies the deployed ``base`` and ``drkf`` weights into drkf_sfm/models/weights/ and
-writes the model card with the held-out validation metric of each run.
+``--ship`` copies the deployed ``base`` and ``drkf`` (as ``drkf-v1``) weights into
+drkf_sfm/models/weights/ and writes their model card entries with the held-out validation metric of each run.
 
 Students (drkf, dbase, base-ft) add the keypoint reprojection term (``w_loc``) to L_ori; it
 sharpened held-out keypoint MMA@1 px from 0.18 to 0.27 (README, "Training"). A stage whose
@@ -31,18 +31,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import sys
-import time
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
 from drkf_sfm.models import MOFA, WEIGHTS_DIR, load_model
 from drkf_sfm.train.data import default_train_dirs, load_images
-from drkf_sfm.train.loop import TrainConfig, train
+from drkf_sfm.train.recipe import hardware, model_meta, run_stage, update_card
 from drkf_sfm.train.validate import describe, held_out_metrics
 
 RECIPES = {
@@ -75,35 +72,10 @@ def stage_plan(recipe: dict, teacher: str) -> dict[str, tuple[str, dict]]:
     }
 
 
-SHIPPED = ("base", "drkf")
+# run -> the shipped weights name (this recipe made the first DRKF weights, now "drkf-v1";
+# "drkf" is the v2 student of pipelines/train_drkf_v2.py)
+SHIPPED = {"base": "base", "drkf": "drkf-v1"}
 ABLATION = ("dbase", "base-ft", "base-short", "rkf-asym", "rkf-equal", "rkf-sum")
-
-
-def run_stage(name: str, stage: str, root: Path, common: dict, images, **over) -> Path:
-    cfg = TrainConfig(stage=stage, output=str(root / name), **{**common, **over})
-    done = root / name / "model.pt"
-    ckpt = root / name / "checkpoint.pt"
-    if ckpt.exists():
-        state = torch.load(ckpt, weights_only=False)
-        # a run made with other settings is not resumed (nor reused): it is set aside (never
-        # deleted) and trained again; where and how fast it ran does not define the model, and
-        # a setting the checkpoint predates counts as its default
-        run_only = ("output", "threads", "device", "checkpoint_every")
-        then = {**asdict(TrainConfig()), **state["config"]}
-        now = asdict(cfg)
-        changed = sorted(k for k in now if k not in run_only and then.get(k) != now[k])
-        if changed:
-            aside = root / f"{name}.replaced-{time.strftime('%Y%m%d-%H%M%S')}"
-            (root / name).rename(aside)
-            print(f"[{name}] settings changed ({', '.join(changed)}): the old run is in {aside}; "
-                  "training it again")
-        elif done.exists() and state["step"] >= cfg.iterations:
-            print(f"[{name}] already trained: {done}")
-            return done
-    t = time.time()
-    path = train(cfg, images=images)
-    print(f"[{name}] trained in {time.time() - t:.0f} s -> {path}")
-    return path
 
 
 def main() -> None:
@@ -150,25 +122,18 @@ def main() -> None:
 
     if args.ship:
         WEIGHTS_DIR.mkdir(parents=True, exist_ok=True)
-        card = {"data": [os.path.relpath(d, Path(__file__).resolve().parents[1]) for d in dirs],
-                "recipe": args.recipe, "recipe_settings": recipe,
-                "command": " ".join(["python", "pipelines/train_drkf.py", *sys.argv[1:]]),
-                "hardware": f"{platform.machine()} {platform.processor() or ''}, "
-                            f"{torch.get_num_threads()} threads, device {args.device}",
-                "validation": metrics, "models": {}}
-        for name in SHIPPED:
-            shutil.copyfile(runs[name], WEIGHTS_DIR / f"{name}.pt")
-            meta = torch.load(runs[name], weights_only=True)["meta"]
-            meta["config"] = {k: v for k, v in meta["config"].items() if k not in ("images", "output")}
-            meta["config"]["teacher"] = meta["config"]["teacher"] and "base (MOFA, N=4)"
-            meta["config"]["init"] = meta["config"]["init"] and "base"
-            log = Path(runs[name]).parent / "log.csv"
-            lines = log.read_text().strip().splitlines() if log.is_file() else []
-            meta["train_seconds_total"] = (float(lines[-1].split(",")[1]) if len(lines) > 1
-                                           else meta.get("train_seconds_this_run"))
-            card["models"][name] = meta
-        (WEIGHTS_DIR / "MODEL_CARD.json").write_text(json.dumps(card, indent=2, default=str))
-        print(f"shipped {sorted(card['models'])} to {WEIGHTS_DIR}")
+        common_entry = {"recipe": f"train_drkf.py --recipe {args.recipe}", "recipe_settings": recipe,
+                        "command": " ".join(["python", "pipelines/train_drkf.py", *sys.argv[1:]]),
+                        "data": [os.path.relpath(d, Path(__file__).resolve().parents[1]) for d in dirs],
+                        "hardware": hardware(args.device)}
+        entries = {}
+        for run, shipped in SHIPPED.items():
+            shutil.copyfile(runs[run], WEIGHTS_DIR / f"{shipped}.pt")
+            entries[shipped] = {**common_entry, "run": run, "validation": metrics[run],
+                                "validation_all_runs": metrics,
+                                "meta": model_meta(runs[run], {"teacher": "base (MOFA, N=4)", "init": "base"})}
+        update_card(WEIGHTS_DIR / "MODEL_CARD.json", entries)
+        print(f"shipped {sorted(entries)} to {WEIGHTS_DIR}")
 
 
 if __name__ == "__main__":

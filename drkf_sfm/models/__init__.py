@@ -1,4 +1,7 @@
-"""Models: the RKF layer, the detect-and-describe network, MOFA, and shipped weights."""
+"""The DRKF models: ``rkf`` the RKF convolution and its fold into one kernel, ``network`` the
+detect-and-describe network (base / RKF variants) and ``deploy()``, ``mofa`` the
+multi-oriented average, ``keypoints`` dense maps to keypoints, ``weights/`` the shipped weights
+and their model card; ``load_model`` / ``save_model`` here."""
 
 from __future__ import annotations
 

@@ -121,7 +121,9 @@ class Trainer:
         missing, unexpected = self.model.load_state_dict(load_model(weights).state_dict(), strict=False)
         # a branch_weight is missing whenever an RKF student loads base weights: not a new branch
         new_fine = [k for k in missing if k.startswith("fine.") and not k.endswith("branch_weight")]
-        if unexpected or any(not k.endswith("branch_weight") for k in set(missing) - set(new_fine)):
+        # a stride-4 descriptor head on stride-8 weights starts from its own init
+        new_head = [k for k in missing if k.startswith("desc_") and not k.endswith("branch_weight")]
+        if unexpected or any(not k.endswith("branch_weight") for k in set(missing) - set(new_fine) - set(new_head)):
             raise ValueError(f"{weights} does not fit stage {self.cfg.stage}: {missing or unexpected}")
         with torch.no_grad():
             if new_fine:  # a detector branch added to trained weights starts silent
