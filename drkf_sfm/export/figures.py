@@ -119,6 +119,8 @@ def histograms(survey: Survey) -> str | None:
     tl = pts["track_length"].astype(int)
     edges = np.arange(1.5, min(int(tl.max()), 40) + 1.5)
     b.hist(np.minimum(tl, 40), bins=edges, color="tab:green")
+    from matplotlib.ticker import MaxNLocator
+    b.xaxis.set_major_locator(MaxNLocator(integer=True))
     b.set_xlabel("track length (photos per point, 40 = 40 or more)")
     b.set_ylabel("points")
     fig.tight_layout()

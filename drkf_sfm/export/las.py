@@ -85,7 +85,8 @@ def write(survey: Survey, compress: bool | None = None) -> Path | None:
     compress = laz_available() if compress is None else compress
     path = survey.output_dir / (LAZ_NAME if compress else LAS_NAME)
     las = build(survey)
-    with atomic.atomic_path(path) as tmp:
-        las.write(str(tmp), do_compress=compress)
+    with atomic.atomic_path(path) as tmp, open(tmp, "wb") as f:
+        # a file object: given a path, laspy picks compression from its suffix (ours: .tmp)
+        las.write(f, do_compress=compress)
     (survey.output_dir / (LAS_NAME if compress else LAZ_NAME)).unlink(missing_ok=True)
     return path
