@@ -10,6 +10,7 @@ carried over, every other distortion term starting at zero), then one global
 the same observations means the model explains the lens better, not that observations were
 dropped. ``--against`` adds the camera-centre distance (after a least-squares Sim3) to another
 model of the same photos, to see whether a lens model changes the shape. Nothing is written.
+The study is ``drkf_sfm.bench.sfm_compare.camera_models``.
 """
 
 from __future__ import annotations
@@ -20,37 +21,10 @@ from pathlib import Path
 
 import pycolmap
 
+from drkf_sfm.bench.sfm_compare.camera_models import rerun
+from drkf_sfm.bench.tables import camera_model_header, camera_model_row
 from drkf_sfm.sfm.database import CAMERA_MODELS, set_colmap_verbosity
 from drkf_sfm.sfm.georef import centre_agreement
-
-
-def convert(cam: pycolmap.Camera, model: str) -> pycolmap.Camera:
-    """``cam`` (any model with f, cx, cy first) as ``model``, extra terms zero except k1."""
-    new = pycolmap.Camera.create_from_model_name(cam.camera_id, model, cam.mean_focal_length(),
-                                                 cam.width, cam.height)
-    new.principal_point_x, new.principal_point_y = cam.principal_point_x, cam.principal_point_y
-    src = dict(zip(cam.params_info.split(", "), cam.params))
-    names = new.params_info.split(", ")
-    key = "k1" if "k1" in names else ("k" if "k" in names else None)
-    if key is not None:
-        params = list(new.params)
-        params[names.index(key)] = float(src.get("k1", src.get("k", 0.0)))
-        new.params = params
-    return new
-
-
-def rerun(model_dir: Path, model: str
-          ) -> tuple[float, float, list[float], pycolmap.Reconstruction]:
-    """(error before, error after, the camera's parameters, the model) under ``model``."""
-    rec = pycolmap.Reconstruction(str(model_dir))
-    for cid, cam in list(rec.cameras.items()):
-        rec.cameras[cid] = convert(cam, model)
-    before = rec.compute_mean_reprojection_error()
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.print_summary = False
-    pycolmap.bundle_adjustment(rec, opts)
-    params = [float(p) for p in next(iter(rec.cameras.values())).params]
-    return before, rec.compute_mean_reprojection_error(), params, rec
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,17 +48,11 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     set_colmap_verbosity(False)
-    extra = " centres vs --against: median / max (m), scale |" if other else ""
-    print("| camera model | mean reprojection error before / after BA (px) | parameters |" + extra)
-    print("|---|---|---|" + ("---|" if other else ""))
+    print(camera_model_header(other is not None))
     for m in models:
         before, after, params, rec = rerun(args.model, m)
-        line = f"| {m} | {before:.3f} / {after:.3f} | {', '.join(f'{v:.5g}' for v in params)} |"
-        if other is not None:
-            a = centre_agreement(other, rec)
-            line += (" - |" if a is None else
-                     f" {a['median_m']:.2f} / {a['max_m']:.2f}, {a['scale']:.4f} |")
-        print(line, flush=True)
+        agreement = centre_agreement(other, rec) if other is not None else None
+        print(camera_model_row(m, before, after, params, other is not None, agreement), flush=True)
     return 0
 
 

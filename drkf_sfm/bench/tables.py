@@ -6,7 +6,8 @@ what these return. Homography: ``homography_table`` (``eval-homography``) and
 ``upsample_table``. BEV: ``bev_summary_table`` (``bev-eval``), ``bev_counts_table``
 (``bev-build``), ``bev_source_table`` (mAA by source and near/far from the flight axis),
 ``bev_ranges_table`` (mAA by rotation from upright) and ``paired_comparison`` (sign test of two
-methods on common pairs). SfM: ``sfm_summary_markdown`` (``pipelines/bench_sfm.py``).
+methods on common pairs). SfM: ``sfm_summary_markdown`` (``pipelines/bench_sfm.py``) and the
+camera-model study's ``camera_model_header`` / ``camera_model_row``.
 """
 
 from __future__ import annotations
@@ -265,3 +266,23 @@ def sfm_summary_markdown(summary: Mapping[str, Any]) -> str:
         lines += ["", "Notes:", ""] + notes
     lines += ["", f"Command: `{summary['command']}`", ""]
     return "\n".join(lines)
+
+
+def camera_model_header(against: bool = False) -> str:
+    """Header of the camera-model study's table (``pipelines/camera_model_ba.py``); ``against``
+    adds the camera-centre agreement column."""
+    extra = " centres vs --against: median / max (m), scale |" if against else ""
+    return ("| camera model | mean reprojection error before / after BA (px) | parameters |"
+            + extra + "\n|---|---|---|" + ("---|" if against else ""))
+
+
+def camera_model_row(model: str, before: float, after: float, params: Sequence[float],
+                     against: bool = False, agreement: Mapping[str, Any] | None = None) -> str:
+    """One row of the camera-model study: reprojection error before / after BA, the camera's
+    parameters and, with ``against``, the centre ``agreement`` (None: not computable)."""
+    line = f"| {model} | {before:.3f} / {after:.3f} | {', '.join(f'{v:.5g}' for v in params)} |"
+    if against:
+        line += (" - |" if agreement is None else
+                 f" {agreement['median_m']:.2f} / {agreement['max_m']:.2f}, "
+                 f"{agreement['scale']:.4f} |")
+    return line
