@@ -381,3 +381,24 @@ def test_unavailable_method_is_skipped(tmp_path, capsys):
                    work_size=160, matcher=_matcher(), progress=False, plot=False)
     assert "xfeat" in res["skipped"] and "skipping xfeat" in capsys.readouterr().out
     assert list(res["splits"]["standard"]["methods"]) == ["sift"]
+
+
+def test_merge_runs_for_one_figure():
+    from drkf_sfm.bench.plots import merge_runs
+    from drkf_sfm.errors import UserError
+
+    def run(methods, seed=0, n=5):
+        return {"dataset": "aerial", "settings": {"max_keypoints": 4096, "seed": seed, "max_images": None},
+                "splits": {"rotated": {"n_pairs": n, "methods": {m: {"mma": {"1": v}} for m, v in methods.items()}}}}
+
+    a, b = run({"x": 0.1, "y": 0.2}), run({"y": 0.3, "z": 0.4})
+    merged = merge_runs([a, b], ["a", "b"], ["z", "y"], {"y": "Y"})
+    assert merged["splits"]["rotated"]["methods"] == {"z": {"mma": {"1": 0.4}}, "Y": {"mma": {"1": 0.3}}}
+    assert a["splits"]["rotated"]["methods"]["y"]["mma"]["1"] == 0.2  # inputs untouched
+    assert list(merge_runs([a, b])["splits"]["rotated"]["methods"]) == ["x", "y", "z"]
+    with pytest.raises(UserError, match="b differs in settings.seed"):
+        merge_runs([a, run({}, seed=1)], ["a", "b"])
+    with pytest.raises(UserError, match="b has other pairs in split rotated"):
+        merge_runs([a, run({}, n=4)], ["a", "b"])
+    with pytest.raises(UserError, match="no results for w"):
+        merge_runs([a], methods=["w"])

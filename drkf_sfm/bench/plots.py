@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Any, Mapping, Sequence
 
 import matplotlib
 
 matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 
+from ..errors import UserError  # noqa: E402
+
 GROUP_TITLES = {"i": "illumination", "v": "viewpoint"}
+# What runs merged into one figure must share: the same generated views and budget.
+SAME_VIEWS = ("dataset", "settings.max_keypoints", "settings.seed", "settings.max_images")
 
 
 def plot_mma(results: dict, path: str | Path) -> Path:
@@ -50,3 +56,39 @@ def plot_mma(results: dict, path: str | Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def _get(d: Any, dotted: str) -> Any:
+    for k in dotted.split("."):
+        d = d.get(k, {}) if isinstance(d, dict) else {}
+    return d
+
+
+def merge_runs(runs: Sequence[Mapping[str, Any]], names: Sequence[str] | None = None,
+               methods: Sequence[str] | None = None, rename: Mapping[str, str] | None = None
+               ) -> dict[str, Any]:
+    """Homography ``results.json`` contents merged method by method (a later run wins).
+
+    Runs must share ``SAME_VIEWS`` and the pair count of every split, or the figure would
+    compare different things (UserError, naming the run by ``names``). ``methods`` picks and
+    orders the methods of every split; ``rename`` maps method names to legend names.
+    """
+    names = list(names) if names is not None else [f"run {i}" for i in range(len(runs))]
+    merged = json.loads(json.dumps(runs[0]))
+    for name, run in zip(names[1:], runs[1:]):
+        for key in SAME_VIEWS:
+            if _get(run, key) != _get(merged, key):
+                raise UserError(f"{name} differs in {key}")
+        for split, info in run["splits"].items():
+            if split not in merged["splits"] or info["n_pairs"] != merged["splits"][split]["n_pairs"]:
+                raise UserError(f"{name} has other pairs in split {split}")
+            merged["splits"][split]["methods"].update(info["methods"])
+    rename = rename or {}
+    for info in merged["splits"].values():
+        found = info["methods"]
+        keep = list(methods) if methods else list(found)
+        missing = [m for m in keep if m not in found]
+        if missing:
+            raise UserError(f"no results for {', '.join(missing)}")
+        info["methods"] = {rename.get(m, m): found[m] for m in keep}
+    return merged
