@@ -48,8 +48,11 @@ class MutualNN(BaseMatcher):
         return {**features, "descriptors": d, "sq": (d * d).sum(1)}
 
     def match(self, data0: Features, data1: Features) -> tuple[torch.Tensor, torch.Tensor]:
+        # one product buffer per matcher, reused pair after pair (not thread-safe)
+        workspace = self.__dict__.setdefault("_workspace", [])
         return mutual_nn(data0["descriptors"], data1["descriptors"], self.conf["ratio"],
-                         self.conf["max_distance"], sq0=data0.get("sq"), sq1=data1.get("sq"))
+                         self.conf["max_distance"], sq0=data0.get("sq"), sq1=data1.get("sq"),
+                         workspace=workspace)
 
 
 def _f64(x: torch.Tensor) -> torch.Tensor:
