@@ -49,7 +49,8 @@ def properties(p: Photo, survey: Survey) -> dict[str, Any]:
         props.update(camera_lat=_r(p.centre_lla[0], 9), camera_lon=_r(p.centre_lla[1], 9),
                      camera_height_m=_r(p.centre_lla[2], 3))
     if p.gps is not None:
-        props.update(gps_lat=_r(p.gps[0], 9), gps_lon=_r(p.gps[1], 9), gps_alt_m=_r(p.gps[2], 3))
+        props.update(gps_lat=_r(p.gps[0], 9), gps_lon=_r(p.gps[1], 9),
+                     gps_alt_m=_r(p.gps[2], 3) if p.gps_alt_known else None)
     if p.centre_enu is not None:
         props["enu_m"] = [round(float(v), 4) for v in p.centre_enu]
         if survey.frame is not None:

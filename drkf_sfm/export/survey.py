@@ -18,7 +18,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import UserError
-from ..sfm import exif
+from ..sfm import exif, georef
 from .crs import LLA, Frame
 
 logger = logging.getLogger(__name__)
@@ -35,7 +35,8 @@ class Photo:
     name: str
     registered: bool = False
     why: str = ""                        # why not registered ("" when registered)
-    gps: LLA | None = None               # EXIF lat, lon, alt
+    gps: LLA | None = None               # EXIF lat, lon, alt (alt filled if missing)
+    gps_alt_known: bool = True           # False: EXIF had no altitude, gps[2] is filled
     centre_enu: np.ndarray | None = None  # camera centre in the model's ENU frame (m)
     centre_lla: LLA | None = None        # ... in WGS84 (lat, lon, ellipsoidal height)
     residual_h: float | None = None      # horizontal / vertical distance to GPS (m)
@@ -181,6 +182,7 @@ def load(output_dir: str | Path, image_dir: str | Path | None = None,
         p = Photo(name, keypoints=keypoints.get(name))
         if image_dir is not None and (image_dir / name).is_file():
             p.gps = exif.read_gps(image_dir / name)
+            p.gps_alt_known = p.gps is None or p.gps[2] is not None
         im = rec.find_image_with_name(name) if rec is not None else None
         if im is not None and im.has_pose:
             p.registered = True
@@ -193,6 +195,11 @@ def load(output_dir: str | Path, image_dir: str | Path | None = None,
             p.residual_v = float(per_image[name]["vertical_m"])
         p.suspect = name in suspects
         survey.photos.append(p)
+    # A fix without altitude gets georef's one rule (the median of the others), so positions
+    # and residuals here are those geo-registration computed.
+    filled = georef.fill_altitudes({p.name: p.gps for p in survey.photos})
+    for p in survey.photos:
+        p.gps = filled[p.name]
     by_name = {p.name: p for p in survey.photos}
     for a, b, n in pairs:
         for name in (a, b):
