@@ -1,5 +1,6 @@
 """How much does enlarging the input help a network's keypoints? The aerial homography benchmark
-for one model at several upsampling factors (``features/confs.py:UPSAMPLE`` is the default).
+for one model at several upsampling factors (the networks' ``upsample`` setting, passed through
+their conf; its default is ``ModelExtractor.default_conf``).
 
     python pipelines/bench_upsample.py [--features drkf] [--factors 1 1.5 2] [--max-images 4]
 
@@ -16,7 +17,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from drkf_sfm.bench.evaluate import evaluate  # noqa: E402
 from drkf_sfm.bench.tables import upsample_table  # noqa: E402
-from drkf_sfm.features.extractors import ModelExtractor, get_extractor  # noqa: E402
+from drkf_sfm.errors import UserError  # noqa: E402
+from drkf_sfm.features.extractors import get_extractor  # noqa: E402
 
 
 def main() -> None:
@@ -30,17 +32,17 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     args = p.parse_args()
 
-    base = get_extractor(args.features, device=args.device)
-    if not isinstance(base, ModelExtractor):
-        raise SystemExit(f"{args.features} is not one of the project's networks")
     methods = []
     for f in args.factors:
-        ex = ModelExtractor(base.model, f"{args.features} x{f:g}", base.max_keypoints, args.device,
-                            weights=base.weights, upsample=f)
-        methods.append((ex.name, ex))
+        try:  # upsample is a setting of the project's networks only
+            ex = get_extractor({"name": args.features, "upsample": f}, device=args.device)
+        except UserError as e:
+            raise SystemExit(f"bench_upsample: error: {e}") from None
+        methods.append((f"{args.features} x{f:g}", ex))
     res = evaluate(args.dataset, "both", methods, output=args.output, max_images=args.max_images,
                    cache_dir=args.cache_dir, device=args.device, plot=False)
     print(upsample_table(res))
+
 
 if __name__ == "__main__":
     main()
