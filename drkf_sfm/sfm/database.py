@@ -242,9 +242,11 @@ def _unique_pairs(pairs: Sequence[tuple[str, str]], names: set[str]) -> list[tup
     return out
 
 
-# RANSAC for learned matches, as hloc: more trials than COLMAP's 10,000 default, since mutual-NN
-# matches of learned features have lower inlier ratios than ratio-tested SIFT.
-VERIFY_OPTIONS = MappingProxyType({"max_num_trials": 20000, "min_inlier_ratio": 0.1,
+# RANSAC for mutual-NN matches of learned features (inlier ratios of 10-80%, so the trial cap,
+# not the confidence, ends most pairs). LO-RANSAC finds a pair's model early; hloc's 20,000
+# trials mostly re-confirm it, at four times the cost of the 5,000 here, for a few percent
+# more inliers on the weakest pairs (see the verification table in the docs).
+VERIFY_OPTIONS = MappingProxyType({"max_num_trials": 5000, "min_inlier_ratio": 0.1,
                                    "confidence": 0.999, "dyn_num_trials_multiplier": 3.0})
 
 
