@@ -112,8 +112,8 @@ def build(image_dir: str | Path, output: str | Path, options: BuildOptions | Non
 
     ``sfm_dir`` (default ``OUTPUT/sfm``) is where the reconstruction is made or resumed; pass an
     existing one to share it between builds; ``overwrite_sfm`` redoes it from scratch (as
-    ``reconstruct --overwrite``). ``reconstruct`` replaces ``drkf_sfm.sfm.reconstruct.main``
-    (tests).
+    ``reconstruct --overwrite``). ``reconstruct`` replaces ``drkf_sfm.sfm.reconstruct.run``
+    (the keyword form of ``reconstruct.main``; tests).
     """
     o = options or BuildOptions()
     num_bins(o.bin_deg)  # validates
@@ -127,7 +127,7 @@ def build(image_dir: str | Path, output: str | Path, options: BuildOptions | Non
     t0 = time.perf_counter()
 
     if reconstruct is None:
-        from ...sfm.reconstruct import main as reconstruct
+        from ...sfm.reconstruct import run as reconstruct
     logger.info("[bev] reconstruction with GPS priors (%s features) in %s", o.gt_features, sfm_dir)
     rec = reconstruct(image_dir, sfm_dir, features=o.gt_features, pairs="gps",
                       num_neighbors=o.num_neighbors, max_keypoints=o.max_keypoints,
