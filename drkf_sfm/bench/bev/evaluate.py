@@ -27,6 +27,7 @@ from .sampling import bin_index, bin_label, num_bins
 from .schema import BEV_JSON, load_bev
 
 RESULTS_JSON = "results.json"
+PAIR_CACHE = "pairs.jsonl"  # per-pair records, in the method's feature-store folder
 
 
 class FeatureCache:
@@ -63,8 +64,6 @@ class FeatureCache:
 
         return self.store.get(name, load, key=self.key(name, file))
 
-
-PAIR_CACHE = "pairs.jsonl"
 
 
 def read_pair_cache(path: Path) -> dict[str, dict[str, Any]]:
