@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "drkf_sfm.bench.cli",
     "drkf_sfm.bench.bev_cli",
     "drkf_sfm.train.cli",
+    "drkf_sfm.sim.cli",
 )
 
 
