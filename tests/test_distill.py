@@ -83,15 +83,14 @@ def test_missing_targets_are_a_clear_error(tmp_path):
 
 
 def test_teacher_losses_are_zero_at_agreement():
-    model = build_model("base", desc_stride=4).eval()
+    model = build_model("base", desc_head="point").eval()
     x = torch.rand(2, 1, 64, 64)
     with torch.no_grad():
         out = model.dense(x)
     kp = torch.rand(2, 30, 2) * 50 + 5
     valid = torch.ones(2, 30, dtype=torch.bool)
     valid[1, 20:] = False
-    from drkf_sfm.train.losses import _sample
-    desc = torch.nn.functional.normalize(_sample(out["descriptors"], kp, (64, 64)), dim=1).transpose(1, 2)
+    desc = out["describe"](kp).transpose(1, 2)
     assert teacher_descriptor_loss(out, kp, desc, valid).item() == pytest.approx(0, abs=1e-5)
     assert teacher_descriptor_loss(out, kp, -desc, valid).item() == pytest.approx(2, abs=1e-4)
     mask = torch.ones(2, 1, 64, 64)
@@ -103,7 +102,7 @@ def test_teacher_losses_are_zero_at_agreement():
 def test_peer_distillation_stage_trains(store, tmp_path):
     images, store = store
     cfg = TrainConfig(stage="drkf-peer", output=str(tmp_path / "run"), iterations=6, batch_size=2,
-                      crop=64, threads=1, teacher_targets=str(store.root), desc_stride=4, w_loc=1.0)
+                      crop=64, threads=1, teacher_targets=str(store.root), desc_head="point", w_loc=1.0)
     tr = Trainer(cfg, images=images)
     with torch.no_grad():
         before = tr.losses(0)["dis_desc"].item()

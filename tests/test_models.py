@@ -98,9 +98,8 @@ def test_network_deploy_is_exact(fusion, size):
     torch.testing.assert_close(b["scores"], a["scores"], atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("desc_stride", [8, 4])
-def test_network_equivariance_rkf_sum(desc_stride):
-    model = randomize_bn(build_model("rkf", fusion="sum", desc_stride=desc_stride)).eval()
+def test_network_equivariance_rkf_sum():
+    model = randomize_bn(build_model("rkf", fusion="sum")).eval()
     x = torch.rand(1, 1, 64, 96)
     with torch.no_grad():
         ref = model.dense(x)["descriptors"]
@@ -110,17 +109,36 @@ def test_network_equivariance_rkf_sum(desc_stride):
 
 
 @pytest.mark.parametrize("fusion", ["sum", "learned"])
-def test_stride4_descriptor_head_deploys_exactly(fusion):
-    model = randomize_bn(build_model("rkf", fusion=fusion, desc_stride=4)).eval()
+def test_point_descriptor_head_deploys_exactly(fusion):
+    model = randomize_bn(build_model("rkf", fusion=fusion, desc_head="point")).eval()
     deployed = model.deploy().eval()
-    assert set(deployed.state_dict()) == set(build_model("base", desc_stride=4).state_dict())
+    assert set(deployed.state_dict()) == set(build_model("base", desc_head="point").state_dict())
     x = torch.rand(1, 1, 61, 90)
     with torch.no_grad():
         a, b = model.dense(x), deployed.dense(x)
-    assert a["descriptors"].shape == (1, 128, 16, 24)  # padded to 64 x 96, stride 4
+    assert a["descriptors"].shape == (1, 128, 8, 12)
     torch.testing.assert_close(b["descriptors"], a["descriptors"], atol=1e-4, rtol=0)
     kp = deployed.extract(x, max_keypoints=50)
     assert kp["descriptors"].shape == (len(kp["keypoints"]), 128)
+    torch.testing.assert_close(kp["descriptors"].norm(dim=1), torch.ones(len(kp["keypoints"])))
+
+
+def test_point_head_describes_the_point_itself():
+    """The grid descriptors are the head at the cell centres, the keypoint descriptors the head
+    at the keypoints (not an interpolation of the grid), and nearby points differ."""
+    from drkf_sfm.models.network import cell_centres
+
+    model = randomize_bn(build_model("base", desc_head="point")).eval()
+    x = torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        maps = model.dense(x)
+        centres = cell_centres(8, 12)[None]
+        torch.testing.assert_close(maps["describe"](centres).reshape(1, 128, 8, 12), maps["descriptors"])
+        near = maps["describe"](torch.tensor([[[30.0, 30.0], [32.0, 30.0]]]))
+        kp = model.extract(x, max_keypoints=20)
+        again = maps["describe"](kp["keypoints"][None])[0].t()
+    assert (near[0, :, 0] * near[0, :, 1]).sum() < 0.999
+    torch.testing.assert_close(kp["descriptors"], again)
 
 
 def test_base_network_is_not_equivariant():

@@ -41,7 +41,7 @@ def sample_descriptors(descriptors: torch.Tensor, xy: torch.Tensor, cell: int) -
 
 def extract_keypoints(
     scores: torch.Tensor,
-    descriptors: torch.Tensor,
+    descriptors,
     max_keypoints: int = 4096,
     nms_radius: int = 2,
     border: int = 4,
@@ -56,7 +56,8 @@ def extract_keypoints(
 
     Args:
         scores: (B, 1, H, W) detection scores in [0, 1].
-        descriptors: (B, D, ceil(H/cell), ceil(W/cell)) dense descriptors.
+        descriptors: (B, D, ceil(H/cell), ceil(W/cell)) dense descriptors, or a function
+            ``(batch index, xy (N, 2)) -> (N, D)`` that describes the points themselves.
     Returns:
         ``keypoints`` (N, 2) x, y in input pixels (top-left pixel centre = 0, 0), ``scores`` (N),
         ``descriptors`` (N, D), sorted by decreasing score.
@@ -77,7 +78,12 @@ def extract_keypoints(
         xy = torch.stack([idx % w, idx // w], 1).to(scores.dtype)
         if subpixel and len(xy):
             xy = refine_subpixel(scores[i, 0], xy)
-        desc = sample_descriptors(descriptors[i], xy, cell) if len(xy) else \
-            descriptors.new_zeros((0, descriptors.shape[1]))
+        if callable(descriptors):
+            desc = descriptors(i, xy) if len(xy) else None
+            if desc is None:
+                desc = scores.new_zeros((0, 0))
+        else:
+            desc = sample_descriptors(descriptors[i], xy, cell) if len(xy) else \
+                descriptors.new_zeros((0, descriptors.shape[1]))
         out.append({"keypoints": xy, "scores": vals, "descriptors": desc})
     return out

@@ -38,15 +38,12 @@ class MOFA(nn.Module):
         super().__init__()
         self.model, self.n_rot = model, n_rot
 
-    @property
-    def desc_stride(self) -> int:
-        return getattr(self.model, "desc_stride", CELL)
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.dense(image)
 
     def dense(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Same contract as ``DRKFNet.dense``."""
+        """Same contract as ``DRKFNet.dense`` (descriptors on the cell grid only)."""
         h, w = image.shape[-2:]
         if h < CELL or w < CELL:
             raise ValueError(f"image of {w}x{h} px is smaller than one {CELL}x{CELL} network cell")
@@ -76,7 +73,7 @@ class MOFA(nn.Module):
             t = 2 * math.pi * n / self.n_rot
             out = self.model.dense(_rotate(x, t))
             valid = (_rotate(_rotate(ones, t), -t) > 0.99).to(x.dtype)
-            valid_d = F.avg_pool2d(valid, self.desc_stride) > 0.99
+            valid_d = F.avg_pool2d(valid, CELL) > 0.99
             desc = desc + _rotate(out["descriptors"], -t) * valid_d
             logits = logits + _rotate(out["logits"], -t) * valid
             scores = scores + _rotate(out["scores"], -t) * valid

@@ -44,10 +44,12 @@ class NetConfig:
     # (upright / rotated) to 0.342 / 0.296 (README, "Training"; the current model card,
     # re-validated with the same weights, reads 0.345 / 0.294).
     fine_detector: bool = True
-    # Stride of the descriptor map: 8 (one per cell) or 4, where a light top-down head adds the
-    # 1/4 features to the upsampled 1/8 ones, so descriptors of keypoints a few pixels apart can
-    # differ (a 1/8 map interpolated bilinearly cannot tell them apart).
-    desc_stride: int = 8
+    # ``dense``: a 1x1 head on the 1/8 features, sampled bilinearly at keypoints (the first
+    # weights). ``point``: the descriptor of a point is an MLP of the features of every scale
+    # sampled around it (a 3x3 pattern at 1/1, 1/2 and 1/4, the point at 1/8), so keypoints a
+    # few pixels apart get different descriptors, as the sparse heads of ALIKED or DISK give;
+    # it costs per keypoint, not per pixel.
+    desc_head: str = "dense"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -80,10 +82,6 @@ class DRKFNet(nn.Module):
 
     cell = CELL
 
-    @property
-    def desc_stride(self) -> int:
-        return self.cfg.desc_stride
-
     def __init__(self, cfg: NetConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or NetConfig()
@@ -97,16 +95,19 @@ class DRKFNet(nn.Module):
                 layers.append(ConvBlock(cfg, cin, ch, k=3))
                 cin = ch
         self.encoder = nn.Sequential(*layers)
-        if cfg.desc_stride not in (4, 8):
-            raise ValueError(f"desc_stride must be 4 or 8, not {cfg.desc_stride}")
-        # index of the first layer after the 1/4 stage, where the stride-4 head taps in
-        self._quarter = cfg.stages[0][1] + sum(1 + n for _, n in cfg.stages[1:3])
+        if cfg.desc_head not in ("dense", "point"):
+            raise ValueError(f"desc_head must be 'dense' or 'point', not {cfg.desc_head!r}")
+        # where each scale ends in the encoder (the point head taps all four)
+        ends, i = [], 0
+        for k, (_, n) in enumerate(cfg.stages):
+            i += n + (k > 0)
+            ends.append(i)
+        self._ends = ends
         # 1x1 heads: a rotated 1x1 kernel is itself, so these stay plain convolutions.
-        self.descriptor = nn.Conv2d(cin, cfg.desc_dim, 1)
-        if cfg.desc_stride == 4:
-            self.desc_lateral = nn.Conv2d(cfg.stages[2][0], cfg.desc_dim, 1, bias=False)
-            self.desc_bn = nn.BatchNorm2d(cfg.desc_dim)
-            self.desc_out = nn.Conv2d(cfg.desc_dim, cfg.desc_dim, 1)
+        if cfg.desc_head == "dense":
+            self.descriptor = nn.Conv2d(cin, cfg.desc_dim, 1)
+        else:
+            self.point_head = PointHead([c for c, _ in cfg.stages], cfg.desc_dim)
         self.detector = nn.Conv2d(cin, CELL * CELL, 1)
         if cfg.fine_detector:
             c1 = cfg.stages[0][0]
@@ -115,12 +116,13 @@ class DRKFNet(nn.Module):
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.dense(image)
 
-    def dense(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+    def dense(self, image: torch.Tensor, grid: bool = True) -> dict[str, torch.Tensor]:
         """Dense maps of a (B, 1, H, W) image in [0, 1].
 
-        Returns ``descriptors`` (B, D, ceil(H/8) * 8 / s, ...) L2-normalised with s the
-        descriptor stride (``cfg.desc_stride``), ``scores``
-        (B, 1, H, W) in [0, 1] and their ``logits``.
+        Returns ``descriptors`` (B, D, ceil(H/8), ceil(W/8)) L2-normalised, one per 8x8 cell
+        (``grid=False`` skips them), ``scores`` (B, 1, H, W) in [0, 1], their ``logits``, and
+        ``describe``: (B, N, 2) pixel positions -> (B, D, N) unit descriptors at those points
+        (bilinear samples of the map for the dense head, the point head's own for ``point``).
         """
         if image.dim() != 4 or image.shape[1] != 1:
             raise ValueError(f"expected a (B, 1, H, W) grayscale tensor, got {tuple(image.shape)}")
@@ -129,19 +131,29 @@ class DRKFNet(nn.Module):
             raise ValueError(f"image of {w}x{h} px is smaller than one {CELL}x{CELL} network cell")
         ph, pw = (-h) % CELL, (-w) % CELL
         x = F.pad(image, (0, pw, 0, ph), mode="replicate") if ph or pw else image
-        full = self.encoder[0](x)  # the first block runs at full resolution
-        quarter = self.encoder[1:self._quarter](full)
-        feat = self.encoder[self._quarter:](quarter)
-        desc = self.descriptor(feat)
-        if self.cfg.desc_stride == 4:
-            up = F.interpolate(desc, scale_factor=2, mode="bilinear", align_corners=False)
-            desc = self.desc_out(F.relu(self.desc_bn(up + self.desc_lateral(quarter))))
-        desc = F.normalize(desc, dim=1)
+        levels, y = [], x
+        for start, end in zip([0, *self._ends[:-1]], self._ends):
+            y = self.encoder[start:end](y)
+            levels.append(y)
+        full, feat = levels[0], levels[-1]  # 1/1 (the first block) and 1/8 features
+        extent = x.shape[-2:]
+        out: dict = {}
+        if self.cfg.desc_head == "dense":
+            dmap = F.normalize(self.descriptor(feat), dim=1)
+            out["describe"] = lambda xy: F.normalize(sample_maps(dmap, xy, extent), dim=1)
+            out["descriptors"] = dmap
+        else:
+            out["describe"] = lambda xy: self.point_head(levels, xy, extent)
+            if grid:
+                b, _, hc, wc = feat.shape
+                centres = cell_centres(hc, wc, feat.device)[None].expand(b, -1, -1)
+                out["descriptors"] = out["describe"](centres).reshape(b, -1, hc, wc)
         logits = F.pixel_shuffle(self.detector(feat), CELL)
         if self.cfg.fine_detector:
             logits = logits + self.fine(full)
         logits = logits[..., :h, :w]
-        return {"descriptors": desc, "scores": torch.sigmoid(logits), "logits": logits}
+        out.update(scores=torch.sigmoid(logits), logits=logits)
+        return out
 
     @torch.no_grad()
     def extract(self, image: torch.Tensor, max_keypoints: int = 4096, **kwargs) -> dict[str, torch.Tensor]:
@@ -161,6 +173,54 @@ class DRKFNet(nn.Module):
 def extract_keypoints_from(model: nn.Module, image: torch.Tensor, max_keypoints: int = 4096,
                            **kwargs) -> dict[str, torch.Tensor]:
     """Shared ``extract`` for anything with a ``dense`` method (the network, MOFA)."""
-    maps = model.dense(image)
-    return extract_keypoints(maps["scores"], maps["descriptors"], max_keypoints,
-                             cell=model.desc_stride, **kwargs)[0]
+    maps = model.dense(image, grid=False) if isinstance(model, DRKFNet) else model.dense(image)
+    describe = maps.get("describe")
+    descriptors = maps.get("descriptors")
+    if describe is not None:  # descriptors at the keypoints themselves
+        descriptors = lambda i, xy: describe(xy[None])[0].t()  # noqa: E731 (only image 0 is kept)
+    return extract_keypoints(maps["scores"], descriptors, max_keypoints, cell=CELL, **kwargs)[0]
+
+
+def cell_centres(h: int, w: int, device=None) -> torch.Tensor:
+    """(h*w, 2) pixel centres x, y of the 8x8 cells of a (h, w) cell grid, row-major."""
+    ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
+    return torch.stack([xs, ys], -1).reshape(-1, 2).float() * CELL + (CELL - 1) / 2
+
+
+def sample_maps(maps: torch.Tensor, xy: torch.Tensor, extent) -> torch.Tensor:
+    """Bilinear samples (B, C, N) of (B, C, h, w) maps covering an image of ``extent`` (H, W)
+    pixels at pixel positions ``xy`` (B, N, 2) (top-left pixel centre = 0, 0)."""
+    hh, ww = extent
+    grid = torch.stack([(xy[..., 0] + 0.5) / ww, (xy[..., 1] + 0.5) / hh], -1) * 2 - 1
+    return F.grid_sample(maps, grid[:, None].to(maps.dtype), mode="bilinear", padding_mode="border",
+                         align_corners=False)[:, :, 0]
+
+
+class PointHead(nn.Module):
+    """Descriptor of a point from the features of every scale sampled around it (see NetConfig)."""
+
+    SPACING = (2, 4, 8, None)  # pixels between the 3x3 samples at 1/1, 1/2, 1/4; 1/8: the point
+
+    def __init__(self, channels: list[int], dim: int, hidden: int = 256):
+        super().__init__()
+        offsets = []
+        for s in self.SPACING:
+            if s is None:
+                offsets.append(torch.zeros(1, 2))
+            else:
+                g = torch.tensor([-s, 0.0, s])
+                offsets.append(torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2))
+        for i, o in enumerate(offsets):
+            self.register_buffer(f"offsets{i}", o, persistent=False)
+        cin = sum(c * len(o) for c, o in zip(channels, offsets))
+        self.mlp = nn.Sequential(nn.Conv1d(cin, hidden, 1), nn.ReLU(inplace=True), nn.Conv1d(hidden, dim, 1))
+
+    def forward(self, levels: list[torch.Tensor], xy: torch.Tensor, extent) -> torch.Tensor:
+        b, n = xy.shape[:2]
+        parts = []
+        for i, fmap in enumerate(levels):
+            off = getattr(self, f"offsets{i}")
+            pts = (xy[:, :, None, :] + off).reshape(b, -1, 2)
+            parts.append(sample_maps(fmap, pts, extent).reshape(b, fmap.shape[1], n, -1)
+                         .permute(0, 1, 3, 2).reshape(b, -1, n))
+        return F.normalize(self.mlp(torch.cat(parts, 1)), dim=1)

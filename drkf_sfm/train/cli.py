@@ -21,8 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--teacher", default="", help="trained base weights; MOFA of it is the teacher")
     p.add_argument("--teacher-targets", type=Path, default=None,
                    help="stored peer-teacher targets (peer stages; pipelines/teacher_targets.py)")
-    p.add_argument("--desc-stride", type=int, choices=[4, 8], default=d.desc_stride,
-                   help="stride of the descriptor map (default 8)")
+    p.add_argument("--desc-head", choices=["dense", "point"], default=d.desc_head,
+                   help="descriptor head: dense 1/8 map (default) or per-point multi-scale MLP")
     p.add_argument("--init", default="", help="start from these trained weights (students: the base)")
     p.add_argument("--fine-detector", action=argparse.BooleanOptionalAction, default=d.fine_detector,
                    help="the full-resolution detector branch (default on)")

@@ -63,7 +63,7 @@ class TrainConfig:
     teacher: str = ""  # weights of the trained base model ("mofa" stages)
     teacher_targets: str = ""  # folder of stored peer-teacher targets ("peer" stages)
     teacher_scales: list = field(default_factory=lambda: list(TEACHER_SCALES))
-    desc_stride: int = 8
+    desc_head: str = "dense"  # or "point" (NetConfig)
     stages: list = field(default_factory=list)  # network widths; empty: NetConfig's default
     init: str = ""  # optional weights to start from
     checkpoint_every: int = 250
@@ -88,7 +88,7 @@ class Trainer:
         variant, self.distilled = STAGES[cfg.stage]
         extra = {"fusion": cfg.fusion, "fusion_init": cfg.fusion_init} if variant == "rkf" else {}
         extra["fine_detector"] = cfg.fine_detector
-        extra["desc_stride"] = cfg.desc_stride
+        extra["desc_head"] = cfg.desc_head
         if cfg.stages:
             extra["stages"] = [tuple(st) for st in cfg.stages]
         self.model = build_model(variant, n_rot=cfg.n_rot, **extra).to(self.device).train()
@@ -121,8 +121,9 @@ class Trainer:
         missing, unexpected = self.model.load_state_dict(load_model(weights).state_dict(), strict=False)
         # a branch_weight is missing whenever an RKF student loads base weights: not a new branch
         new_fine = [k for k in missing if k.startswith("fine.") and not k.endswith("branch_weight")]
-        # a stride-4 descriptor head on stride-8 weights starts from its own init
-        new_head = [k for k in missing if k.startswith("desc_") and not k.endswith("branch_weight")]
+        # a point descriptor head on dense-head weights starts from its own init
+        new_head = [k for k in missing if k.startswith("point_head.")]
+        unexpected = [k for k in unexpected if not (new_head and k.startswith("descriptor."))]
         if unexpected or any(not k.endswith("branch_weight") for k in set(missing) - set(new_fine) - set(new_head)):
             raise ValueError(f"{weights} does not fit stage {self.cfg.stage}: {missing or unexpected}")
         with torch.no_grad():
@@ -147,8 +148,8 @@ class Trainer:
         img0, img1, H, m0, m1, c0, c1 = items
         both = self.model.dense(torch.cat([img0, img1]))
         b = img0.shape[0]
-        out0 = {k: v[:b] for k, v in both.items()}
-        out1 = {k: v[b:] for k, v in both.items()}
+        out0 = {k: v[:b] for k, v in both.items() if k != "describe"}
+        out1 = {k: v[b:] for k, v in both.items() if k != "describe"}
         terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=self.cfg.desc_loss,
                                          detach_scores=self.cfg.detector == "corners")}
         rep, peak = detector_losses(out0, out1, H, m0, m1)
@@ -174,10 +175,8 @@ class Trainer:
         + lambda2 * L_dis against the stored peer teacher (descriptors at its keypoints, local
         score softmax)."""
         cfg = self.cfg
-        both = self.model.dense(torch.cat([img0, img1]))
-        b = img0.shape[0]
-        out0 = {k: v[:b] for k, v in both.items()}
-        out1 = {k: v[b:] for k, v in both.items()}
+        # one pass per view: each output's ``describe`` then covers exactly its own batch
+        out0, out1 = self.model.dense(img0), self.model.dense(img1)
         terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=cfg.desc_loss, detach_scores=True)}
         terms["rep"] = cfg.w_rep * detector_losses(out0, out1, H, m0, m1)[0]
         hw = img0.shape[-2:]

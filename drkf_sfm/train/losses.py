@@ -29,8 +29,6 @@ constant for the student), so the score term is a KL divergence: same gradients,
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 
@@ -60,11 +58,13 @@ def _sample(maps: torch.Tensor, xy: torch.Tensor, size_hw) -> torch.Tensor:
     return F.grid_sample(maps, grid[:, None], mode="bilinear", align_corners=False)[:, :, 0]
 
 
-def _map_extent(desc: torch.Tensor, scores: torch.Tensor) -> tuple[int, int]:
-    """Image extent (h, w) in pixels covered by a descriptor map of any stride: the input padded
-    to whole cells."""
-    h, w = scores.shape[-2:]
-    return CELL * math.ceil(h / CELL), CELL * math.ceil(w / CELL)
+def _describe(out: dict, xy: torch.Tensor) -> torch.Tensor:
+    """Unit descriptors (B, D, N) at pixel positions ``xy`` (B, N, 2): the network's own
+    ``describe`` when the output has it, else bilinear samples of its 1/8 descriptor map."""
+    if "describe" in out:
+        return out["describe"](xy)
+    d = out["descriptors"]
+    return F.normalize(_sample(d, xy, (d.shape[-2] * CELL, d.shape[-1] * CELL)), dim=1)
 
 
 def correspondences(H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor, grid_hw, image_hw):
@@ -89,14 +89,11 @@ def descriptor_loss(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor
     explicit detector target, D2-Net's weighting gradient (raise scores wherever matching is
     easy) fights that target and measurably undid it in our runs.
     """
-    d0, d1 = out0["descriptors"], out1["descriptors"]
+    d0 = out0["descriptors"]
     image_hw = out0["scores"].shape[-2:]
-    extent = _map_extent(d0, out0["scores"])
-    p0, p1, valid = correspondences(H, mask0, mask1, (extent[0] // CELL, extent[1] // CELL), image_hw)
-    # one correspondence per 8x8 cell, whatever the descriptor stride (at stride 8 these
-    # samples are the map's own values)
-    f0_all = F.normalize(_sample(d0, p0, extent), dim=1) if d0.shape[-1] * CELL != extent[1] else d0.flatten(2)
-    f1_all = F.normalize(_sample(d1, p1, extent), dim=1)
+    p0, p1, valid = correspondences(H, mask0, mask1, d0.shape[-2:], image_hw)
+    f0_all = d0.flatten(2)  # (B, D, N): one correspondence per 8x8 cell
+    f1_all = _describe(out1, p1)
     s0 = F.max_pool2d(out0["scores"], CELL).flatten(2)[:, 0]  # best score in each cell
     s1 = _sample(F.max_pool2d(out1["scores"], CELL, stride=1, padding=CELL // 2)[..., :image_hw[0], :image_hw[1]],
                  p1, image_hw)[:, 0]
@@ -243,10 +240,9 @@ def distillation_loss(student: dict, teacher: dict, lambda1: float = 1.0) -> tup
 def teacher_descriptor_loss(out: dict, kp: torch.Tensor, desc: torch.Tensor,
                             valid: torch.Tensor) -> torch.Tensor:
     """L_dis (descriptors) against a sparse teacher: mean L2 distance between the student's
-    descriptor map sampled at the teacher keypoints ``kp`` (B, K, 2) and their teacher
-    descriptors ``desc`` (B, K, D), over ``valid`` (B, K)."""
-    d = out["descriptors"]
-    f = F.normalize(_sample(d, kp, _map_extent(d, out["scores"])), dim=1).transpose(1, 2)  # (B, K, D)
+    descriptors at the teacher keypoints ``kp`` (B, K, 2) and their teacher descriptors
+    ``desc`` (B, K, D), over ``valid`` (B, K)."""
+    f = _describe(out, kp).transpose(1, 2)  # (B, K, D)
     dist = (f - desc).norm(dim=-1)
     return (dist * valid).sum() / valid.sum().clamp(min=1)
 
