@@ -303,12 +303,10 @@ def verify(database_path: str | Path, num_threads: int | None = None, random_see
         try:
             for (i1, i2, m), geom in tqdm(zip(jobs, results), total=len(jobs), desc="verify",
                                           unit="pair", disable=not progress or not jobs):
-                # As COLMAP's verifier: too few matches or inliers leave an empty geometry.
+                # As COLMAP's verifier: too few matches or inliers make a degenerate pair.
                 if geom is None or len(geom.inlier_matches) < tvg.min_num_inliers:
                     geom = pycolmap.TwoViewGeometry()
-                    if len(m) < tvg.min_num_inliers:
-                        db.delete_matches(i1, i2)
-                        db.write_matches(i1, i2, np.zeros((0, 2), np.uint32))
+                    geom.config = pycolmap.TwoViewGeometryConfiguration.DEGENERATE
                 else:
                     verified += 1
                     inliers += len(geom.inlier_matches)
