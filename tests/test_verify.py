@@ -1,0 +1,95 @@
+"""Geometric verification on the 8-photo subset: our thread-pool ``verify`` gives pycolmap's own
+geometries, shows progress, and its default trial count keeps the pairs and inliers that
+hloc's 20,000 trials (the import's setting before) verify."""
+
+from __future__ import annotations
+
+import shutil
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from drkf_sfm.sfm import database
+
+from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
+
+pytestmark = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra dataset not present")
+
+
+def _geometries(path: Path) -> dict[int, tuple]:
+    """pair id -> (config, inlier matches, E, F, H) of the pairs that kept >= 15 inliers."""
+    with pycolmap.Database.open(str(path)) as db:
+        ids, geoms = db.read_two_view_geometries()
+    return {i: (int(g.config), g.inlier_matches.tobytes(),
+                *(None if getattr(g, k) is None else np.asarray(getattr(g, k)).tobytes()
+                  for k in "EFH"))
+            for i, g in zip(ids, geoms) if len(g.inlier_matches) >= 15}
+
+
+def _rows(path: Path, table: str) -> list[tuple]:
+    with sqlite3.connect(path) as c:
+        return c.execute(f"SELECT * FROM {table} ORDER BY pair_id").fetchall()
+
+
+def _count(geometry: tuple) -> int:
+    return len(geometry[1]) // 8      # (K, 2) uint32 inlier matches
+
+
+def _pycolmap_verify(path: Path, **ransac) -> None:
+    """What the import ran before: pycolmap's verifier over the matched pairs, seeded."""
+    pycolmap.geometric_verification(
+        str(path), verifier_options=pycolmap.GeometricVerifierOptions(num_threads=2),
+        pairing_options=pycolmap.ExistingMatchedPairingOptions(),
+        two_view_geometry_options=database.two_view_options(0, **ransac))
+
+
+@pytest.fixture(scope="module")
+def matched_db(caliterra_recon, tmp_path_factory) -> Path:
+    """The subset's database with its matches but no verification."""
+    path = tmp_path_factory.mktemp("verify") / "matched.db"
+    shutil.copy(caliterra_recon["out"] / "database.db", path)
+    with pycolmap.Database.open(str(path)) as db:
+        db.clear_two_view_geometries()
+    database.set_colmap_verbosity(False)
+    return path
+
+
+def test_verify_gives_pycolmaps_geometries_with_progress(matched_db, tmp_path, capfd):
+    ours, theirs = tmp_path / "ours.db", tmp_path / "theirs.db"
+    shutil.copy(matched_db, ours)
+    rng = np.random.default_rng(0)
+    with pycolmap.Database.open(str(ours)) as db:   # 10 pairs keep the test short
+        pair_ids, matches = db.read_all_matches()
+        for p in pair_ids[10:]:
+            db.delete_matches(*pycolmap.pair_id_to_image_pair(p))
+        # too few matches to try, and matches that fit no geometry: both degenerate pairs
+        shuffled = np.c_[matches[1][:, 0], rng.permutation(matches[1][:, 1])]
+        for p, m in zip(pair_ids[:2], (matches[0][:10], shuffled)):
+            i1, i2 = pycolmap.pair_id_to_image_pair(p)
+            db.delete_matches(i1, i2)
+            db.write_matches(i1, i2, np.ascontiguousarray(m, np.uint32))
+    shutil.copy(ours, theirs)
+    _pycolmap_verify(theirs)
+    verified, inliers = database.verify(ours, num_threads=2)
+    err = capfd.readouterr().err
+    assert "verify" in err and "10/10" in err and "pair" in err
+    # The verification tables hold the same rows, byte for byte.
+    for table in ("two_view_geometries", "matches"):
+        assert _rows(ours, table) == _rows(theirs, table)
+    expected = _geometries(theirs)
+    assert verified == len(expected) == 8
+    assert inliers == sum(_count(v) for v in expected.values())
+
+
+def test_default_trials_keep_the_verified_pairs_and_inliers(matched_db, caliterra_recon, tmp_path):
+    before = tmp_path / "before.db"
+    shutil.copy(matched_db, before)
+    _pycolmap_verify(before, max_num_trials=20000)
+    old = {p: _count(v) for p, v in _geometries(before).items()}
+    new = {p: _count(v) for p, v in _geometries(caliterra_recon["out"] / "database.db").items()}
+    assert set(new) == set(old) and len(old) >= 20
+    assert sum(new.values()) >= 0.97 * sum(old.values())
+    assert all(new[p] >= 0.85 * old[p] for p in old)
