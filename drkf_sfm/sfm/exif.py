@@ -174,12 +174,9 @@ def rescale_focal(focal_px: float, exif_size: tuple[int, int] | None,
     return focal_px * 0.5 * (sx + sy)
 
 
-def _focal_from_tags(tags: dict[str, Any], width: int, height: int) -> float | None:
-    """Focal in pixels of the photo *as the EXIF describes it*, COLMAP's lookup order."""
-    longest = max(width, height)
-    f35 = tags.get("FocalLengthIn35mmFilm")
-    if isinstance(f35, (int, float)) and f35 > 0:
-        return float(f35) / 35.0 * longest  # 35 mm film: 36 mm long side, COLMAP uses 35
+def _focal_plane_px(tags: dict[str, Any]) -> float | None:
+    """Focal in pixels from FocalLength and the focal-plane resolution, at the pixel size the
+    tags describe (``rescale_focal`` brings it to the file)."""
     fmm, res = tags.get("FocalLength"), tags.get("FocalPlaneXResolution")
     unit = tags.get("FocalPlaneResolutionUnit", 2)
     mm_per_unit = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}.get(unit)
@@ -199,7 +196,9 @@ class CameraPrior:
     has_prior_focal: bool   # False: the 1.2*max(w, h) fallback
     make: str
     model: str
-    rescaled: bool          # True: the EXIF focal was rescaled for a resized photo
+    rescaled: bool          # True: the focal-plane focal was rescaled for a resized photo
+    focal_source: str = ""  # sensor | focal_plane | 35mm | fallback (``focal.focal_prior``)
+    focal_rel_std: float = 0.0
 
     @property
     def key(self) -> tuple[str, str, int, int]:
@@ -209,32 +208,27 @@ class CameraPrior:
 
 def camera_prior(path: str | Path, camera_model: str = "SIMPLE_RADIAL",
                  tags: dict[str, Any] | None = None) -> CameraPrior:
-    """Focal prior and size of one photo, rescaling stale EXIF focal for resized files.
+    """Focal prior (``focal.focal_prior``) and pixel size of one photo.
 
-    pycolmap infers the camera (file size + EXIF focal, its sensor database as a fallback);
-    when the EXIF pixel dimensions differ from the file's, the FocalPlane tags describe the
-    original sensor readout, so the pixel focal is rescaled. Focal-in-35mm is size-independent
-    in pycolmap's formula (it uses the file size), so only the FocalPlane route needs it.
+    The size is what pycolmap reads (the raw pixel grid, EXIF orientation ignored), so the
+    prior and COLMAP agree on the frame.
     """
+    from .focal import focal_prior
+
     opts = pycolmap.ImageReaderOptions(camera_model=camera_model)
     cam = pycolmap.infer_camera_from_image(str(path), opts)
     width, height = int(cam.width), int(cam.height)
     tags = read_exif(path) if tags is None else tags
     make, model = str(tags.get("Make", "")), str(tags.get("Model", ""))
-    focal = float(cam.mean_focal_length())
-    has_prior = bool(cam.has_prior_focal_length)
+    plane = _focal_plane_px(tags)
     rescaled = False
-    if has_prior:
-        uses_f35 = isinstance(tags.get("FocalLengthIn35mmFilm"), (int, float)) \
-            and tags["FocalLengthIn35mmFilm"] > 0
-        from_tags = _focal_from_tags(tags, width, height)
-        # Only rescale when pycolmap's number is the FocalPlane one (not its sensor DB guess).
-        if not uses_f35 and from_tags and abs(from_tags - focal) < 1e-3 * focal:
-            new = rescale_focal(focal, exif_pixel_size(tags), (width, height))
-            rescaled = abs(new - focal) > 1e-6 * focal
-            focal = new
-    else:
-        focal = DEFAULT_FOCAL_FACTOR * max(width, height)
+    if plane:
+        new = rescale_focal(plane, exif_pixel_size(tags), (width, height))
+        rescaled, plane = abs(new - plane) > 1e-6 * plane, new
+    prior = focal_prior(tags, width, height, plane)
+    rescaled = rescaled and prior.source == "focal_plane"
+    if not prior.known:
         logger.warning("%s: no focal length in EXIF; using %.0f px (1.2 x max side), "
-                       "bundle adjustment will refine it.", Path(path).name, focal)
-    return CameraPrior(width, height, focal, has_prior, make, model, rescaled)
+                       "bundle adjustment will refine it.", Path(path).name, prior.focal)
+    return CameraPrior(width, height, prior.focal, prior.known, make, model, rescaled,
+                       prior.source, prior.rel_std)
