@@ -9,8 +9,9 @@ focal-plane tags still describe the original. In order of trust:
 2. focal length (mm) and the focal-plane resolution tags, rescaled to the file's size
    (``exif.rescale_focal``); where a sensor width is known too and the two disagree by more
    than ``AGREE``, the tags are stale and the sensor width wins;
-3. the 35-mm equivalent over the diagonal of the *sensor's* frame (a frame wider than 4:3 is
-   taken as a full-width crop of a 4:3 sensor, the format of nearly every drone camera);
+3. the 35-mm equivalent over the diagonal of the *sensor's* frame (a 16:9 frame is taken as a
+   full-width crop of a 4:3 sensor, the format of nearly every drone camera; 3:2 and 4:3 frames
+   as the sensor's own);
 4. none: 1.2 x the long side, COLMAP's fallback.
 
 The long side of the photo is taken to span the sensor's long side (true of full-frame photos
@@ -45,6 +46,7 @@ SENSOR_WIDTH_MM = {
     "Canon PowerShot ELPH 300 HS": _INCH_1_2_3,
     "Canon PowerShot S100": 7.44,  # 1/1.7"
 }
+WIDE_CROP = 1.7  # frames this wide (16:9) are crops; 3:2 and 4:3 are sensors' own formats
 AGREE = 0.10  # focal-plane tags within 10 % of the sensor-width focal are taken as current
 FALLBACK_FACTOR = 1.2  # COLMAP's: 1.2 x the long side when EXIF has nothing
 DIAGONAL_35MM = math.hypot(36.0, 24.0)
@@ -87,7 +89,7 @@ def focal_prior(tags: dict[str, Any], width: int, height: int, focal_plane_px: f
     f35 = _number(tags, "FocalLengthIn35mmFilm")
     if f35:
         short = min(width, height)
-        if long_side / short > 4 / 3 + 1e-3:  # a full-width crop of a 4:3 sensor
+        if long_side / short > WIDE_CROP:  # a 16:9 full-width crop of a 4:3 sensor
             short = long_side * 3 / 4
         return FocalPrior(f35 / DIAGONAL_35MM * math.hypot(long_side, short), "35mm", STD["35mm"])
     return FocalPrior(FALLBACK_FACTOR * long_side, "fallback", STD["fallback"])
