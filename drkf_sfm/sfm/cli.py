@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 
 from ..errors import UserError
-from .database import CAMERA_MODELS, CAMERA_MODES, DEFAULT_CAMERA_MODEL, DEFAULT_GPS_STD
+from .database import CAMERA_MODELS, CAMERA_MODES, DEFAULT_GPS_STD
+from .mapping import MAPPERS
 
 DEFAULT_FEATURES = "drkf"
 
@@ -14,8 +15,9 @@ DEFAULT_FEATURES = "drkf"
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera-mode", choices=CAMERA_MODES, default="per-camera",
                    help="one camera per make/model/size (default), one for all, or per image")
-    p.add_argument("--camera-model", choices=CAMERA_MODELS, default=DEFAULT_CAMERA_MODEL,
-                   help="COLMAP camera model (default %(default)s: Brown-Conrady k1 k2 p1 p2)")
+    p.add_argument("--camera-model", choices=("auto", *CAMERA_MODELS), default="auto",
+                   help="COLMAP camera model; auto (default) maps with SIMPLE_RADIAL and frees the "
+                        "OPENCV lens terms (k1 k2 p1 p2, fx fy) only where that is safe")
     p.add_argument("--gps-std", type=float, nargs=2, metavar=("H", "V"),
                    default=list(DEFAULT_GPS_STD),
                    help="GPS standard deviation in metres, horizontal and vertical "
@@ -48,8 +50,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-keypoints", type=int, default=4096)
     p.add_argument("--resize-max", type=int, default=1600)
     p.add_argument("--device", default="auto")
+    p.add_argument("--mapper", choices=MAPPERS, default="incremental",
+                   help="pycolmap mapper: incremental (default), global (GLOMAP) or "
+                        "hierarchical (clusters mapped incrementally, then merged)")
     p.add_argument("--mapper-option", action="append", default=[], metavar="NAME=VALUE",
-                   help="a pycolmap IncrementalPipelineOptions field, e.g. "
+                   help="a field of the mapper's pycolmap options (IncrementalPipelineOptions, "
+                        "GlobalPipelineOptions, HierarchicalPipelineOptions), e.g. "
                         "mapper.init_min_num_inliers=50 (repeatable)")
     p.add_argument("--overwrite", action="store_true", help="redo every stage")
     _add_common(p)
@@ -77,6 +83,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
     p.add_argument("--no-priors", action="store_true",
                    help="ignore the database's pose priors in bundle adjustment")
+    p.add_argument("--mapper", choices=MAPPERS, default="incremental",
+                   help="pycolmap mapper (default %(default)s)")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
     _add_vertical(p)
     p.set_defaults(func=_map)
@@ -91,7 +99,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
         use_priors=not args.no_priors, verbose=args.verbose, overwrite=args.overwrite,
         camera_mode=args.camera_mode, camera_model=args.camera_model,
         gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical,
-        mapper_options=_parse_options(args.mapper_option))
+        mapper=args.mapper, mapper_options=_parse_options(args.mapper_option))
     rec = reconstruct.main(conf, args.images, args.output)
     if rec is None:
         print("drkf-sfm reconstruct: no model could be built; see report.json")
@@ -122,7 +130,8 @@ def _import(args: argparse.Namespace) -> int:
 
     database.import_features(args.images, args.database, args.features, args.matches,
                              args.pairs, camera_mode=args.camera_mode,
-                             camera_model=args.camera_model,
+                             # auto: the database holds the camera the mapper starts from
+                             camera_model="SIMPLE_RADIAL" if args.camera_model == "auto" else args.camera_model,
                              gps_std=None if args.no_priors else tuple(args.gps_std),
                              verbose=args.verbose)
     return 0
@@ -140,7 +149,8 @@ def _map(args: argparse.Namespace) -> int:
         rec = reconstruct.map_and_register(args.database, args.images, out, gps,
                                            use_priors=not args.no_priors,
                                            verbose=args.verbose,
-                                           vertical=args.georef_vertical)
+                                           vertical=args.georef_vertical,
+                                           mapper=args.mapper)
     if rec is None:
         print("drkf-sfm map: no model could be built")
         return 1

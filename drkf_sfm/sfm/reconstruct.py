@@ -30,6 +30,7 @@ import pycolmap
 from .. import export
 from ..errors import UserError
 from ..features import h5io
+from . import camera_model as camera_models
 from . import database, georef, mapping, report
 from .stages import Stages, digest, file_digest
 from .survey import Survey
@@ -58,9 +59,10 @@ class ReconstructConf:
     use_priors: bool = True
     gps_std: tuple[float, float] = database.DEFAULT_GPS_STD
     camera_mode: str = "per-camera"
-    camera_model: str = database.DEFAULT_CAMERA_MODEL
+    camera_model: str = "auto"  # or a COLMAP model of database.CAMERA_MODELS
     georef_vertical: str = "auto"
-    # passed on to pycolmap.IncrementalPipelineOptions (e.g. {"min_num_matches": 10})
+    mapper: str = "incremental"  # incremental | global | hierarchical (mapping.MAPPERS)
+    # passed on to the mapper's pycolmap options (e.g. {"min_num_matches": 10})
     mapper_options: dict = field(default_factory=dict)
     device: str = "auto"
     verbose: bool = False
@@ -75,8 +77,9 @@ class ReconstructConf:
             raise UserError(f"--pairs must be one of {', '.join(STRATEGIES)}, not {self.pairs!r}")
         if self.camera_mode not in database.CAMERA_MODES:
             raise UserError(f"camera mode must be one of {', '.join(database.CAMERA_MODES)}")
-        if self.camera_model not in database.CAMERA_MODELS:
-            raise UserError(f"camera model must be one of {', '.join(database.CAMERA_MODELS)}")
+        if self.camera_model not in (camera_models.AUTO, *database.CAMERA_MODELS):
+            raise UserError(f"camera model must be auto or one of {', '.join(database.CAMERA_MODELS)}")
+        mapping.check_mapper(self.mapper)
 
 
 @contextlib.contextmanager
@@ -147,9 +150,13 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                      max_error: float = GEOREF_MAX_ERROR, vertical: str = "auto",
                      stages: Stages | None = None,
                      settings: Mapping[str, Any] | None = None,
-                     mapper_options: Mapping[str, Any] | None = None
+                     mapper_options: Mapping[str, Any] | None = None,
+                     mapper: str = "incremental", camera_model: str | None = None
                      ) -> pycolmap.Reconstruction | None:
-    """Map (unless ``skip_mapping`` and a model exists), geo-register, write the report."""
+    """Map (unless ``skip_mapping`` and a model exists), geo-register, write the report.
+
+    ``camera_model="auto"``: the database holds SIMPLE_RADIAL cameras; after mapping the model
+    is refined under OPENCV where that is safe (``camera_model.refine``)."""
     output_dir = Path(output_dir)
     model_dir = output_dir / "sparse" / "0"
     timer = stages or Stages(output_dir)
@@ -157,11 +164,18 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         timer.skip("map")
         rec: pycolmap.Reconstruction | None = pycolmap.Reconstruction(str(model_dir))
     else:
-        logger.info("[map] incremental mapping%s", " with GPS priors" if use_priors else "")
+        logger.info("[map] %s mapping%s", mapper, " with GPS priors" if use_priors else "")
         with timer.timed("map"):
             rec = mapping.run_mapping(database_path, image_dir, model_dir,
                                       use_priors=use_priors, verbose=verbose,
-                                      options=mapper_options)
+                                      options=mapper_options, mapper=mapper)
+        timer.data.pop("camera_model", None)
+        if rec is not None and camera_model == camera_models.AUTO:
+            with timer.timed("camera_model"):
+                rec, decision = camera_models.refine(rec)
+            mapping.write_model(rec, model_dir)
+            timer.data["camera_model"] = decision
+            logger.info("[camera] %s kept: %s", decision["kept"], decision["reason"])
 
     geo = None
     if rec is not None and any(p is not None for p in gps.values()):
@@ -186,6 +200,8 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     with timer.timed("report"):
         report.write_figures(rec, geo, output_dir)
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
+    if "camera_model" in timer.data:
+        rep["camera_model"] = timer.data["camera_model"]
     report.write_json(output_dir / "report.json", rep)
     logger.info("[report] %s", output_dir / "report.json")
     export.write_all(output_dir, image_dir=image_dir)  # LAS, GeoJSON, KML, HTML; lists outputs
@@ -238,6 +254,7 @@ class _Run:
                          "use_priors": conf.use_priors, "camera_mode": conf.camera_mode,
                          "camera_model": conf.camera_model, "gps_std_m": list(conf.gps_std),
                          "georef_vertical": conf.georef_vertical,
+                         "mapper": conf.mapper,
                          "mapper_options": dict(conf.mapper_options)}
         if conf.overwrite:
             for p in (self.paths["pairs"], self.paths["database"]):
@@ -261,7 +278,8 @@ class _Run:
         self.pair(usable, survey, pairs)
         self.match()
         self.import_(survey, priors)
-        key = digest(self.stages.key("import"), priors, self.conf.mapper_options)
+        key = digest(self.stages.key("import"), priors, self.conf.mapper_options,
+                     *([self.conf.mapper] if self.conf.mapper != "incremental" else []))
         skip = self.stages.done("map", key)
         if not skip:
             self.stages.forget("map")
@@ -270,7 +288,8 @@ class _Run:
                                use_priors=priors, verbose=self.conf.verbose,
                                skip_mapping=skip, vertical=self.conf.georef_vertical,
                                stages=self.stages, settings=self.settings,
-                               mapper_options=self.conf.mapper_options)
+                               mapper_options=self.conf.mapper_options,
+                               mapper=self.conf.mapper, camera_model=self.conf.camera_model)
         if rec is not None:
             self.stages.mark("map", key)
         return rec
@@ -351,7 +370,8 @@ class _Run:
             self.stages.forget("map")
         self.stages.run("import", key, lambda: database.import_features(
             self.image_dir, self.paths["database"], self.paths["features"], self.paths["matches"],
-            self.paths["pairs"], camera_mode=c.camera_mode, camera_model=c.camera_model,
+            self.paths["pairs"], camera_mode=c.camera_mode,
+            camera_model=camera_models.MAPPING_MODEL if c.camera_model == camera_models.AUTO else c.camera_model,
             gps_std=c.gps_std if priors else None, survey=survey, verbose=c.verbose),
             outputs=[self.paths["database"]],
             message="COLMAP database" + (" with GPS priors" if priors else ""))

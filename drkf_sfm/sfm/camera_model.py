@@ -1,0 +1,99 @@
+"""The camera model, safe by construction: map with one focal length, then free the lens.
+
+``OPENCV`` (two focal lengths, k1 k2 p1 p2) fits a real lens better, but with few photos or
+flat ground bundle adjustment trades its terms against each other and the mapper registers
+fewer photos (fx/fy running to 2-5x the prior). So ``reconstruct --camera-model auto`` maps with
+``SIMPLE_RADIAL`` (one focal from the EXIF prior, one radial term) and then bundle-adjusts the
+finished model once more under ``OPENCV`` (``convert``: focal, principal point and k1 carried
+over), keeping it only when the model is well constrained and the result is physically sane and
+no worse; otherwise the SIMPLE_RADIAL model stays. Either way as many photos register as with
+SIMPLE_RADIAL, and ``report.json`` says which model was kept and why.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import pycolmap
+
+logger = logging.getLogger(__name__)
+
+AUTO = "auto"
+MAPPING_MODEL = "SIMPLE_RADIAL"
+REFINED_MODEL = "OPENCV"
+# when the lens terms are well constrained
+MIN_IMAGES, MIN_POINTS = 8, 1000
+# when the refined lens is physically sane
+MAX_ASPECT = 0.01  # |fx / fy - 1|
+MAX_FOCAL_CHANGE = 0.05  # relative to the SIMPLE_RADIAL focal
+MAX_RADIAL = 0.5  # |k1|, |k2| of a survey lens at normalised image coordinates
+MAX_TANGENTIAL = 0.01  # |p1|, |p2|
+
+
+def convert(cam: pycolmap.Camera, model: str) -> pycolmap.Camera:
+    """``cam`` (any model with f, cx, cy first) as ``model``, extra terms zero except k1."""
+    new = pycolmap.Camera.create_from_model_name(cam.camera_id, model, cam.mean_focal_length(),
+                                                 cam.width, cam.height)
+    new.principal_point_x, new.principal_point_y = cam.principal_point_x, cam.principal_point_y
+    new.has_prior_focal_length = cam.has_prior_focal_length
+    src = dict(zip(cam.params_info.split(", "), cam.params))
+    names = new.params_info.split(", ")
+    key = "k1" if "k1" in names else ("k" if "k" in names else None)
+    if key is not None:
+        params = list(new.params)
+        params[names.index(key)] = float(src.get("k1", src.get("k", 0.0)))
+        new.params = params
+    return new
+
+
+def _params(cam: pycolmap.Camera) -> dict[str, float]:
+    return {k: float(v) for k, v in zip(cam.params_info.split(", "), cam.params)}
+
+
+def insane(before: pycolmap.Camera, after: pycolmap.Camera) -> str | None:
+    """Why a refined OPENCV camera is not physically plausible (None if it is)."""
+    p = _params(after)
+    f0 = before.mean_focal_length()
+    if abs(p["fx"] / p["fy"] - 1) > MAX_ASPECT:
+        return f"fx/fy = {p['fx'] / p['fy']:.3f}"
+    if abs(after.mean_focal_length() / f0 - 1) > MAX_FOCAL_CHANGE:
+        return f"focal moved from {f0:.0f} to {after.mean_focal_length():.0f} px"
+    if max(abs(p["k1"]), abs(p["k2"])) > MAX_RADIAL:
+        return f"radial terms k1 {p['k1']:.3f}, k2 {p['k2']:.3f}"
+    if max(abs(p["p1"]), abs(p["p2"])) > MAX_TANGENTIAL:
+        return f"tangential terms p1 {p['p1']:.4f}, p2 {p['p2']:.4f}"
+    return None
+
+
+def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL
+           ) -> tuple[pycolmap.Reconstruction, dict[str, Any]]:
+    """``rec`` bundle-adjusted under ``model`` if that is well constrained, sane and no worse;
+    else ``rec`` itself. Returns (model to keep, decision for report.json)."""
+    decision: dict[str, Any] = {"mapped_with": MAPPING_MODEL, "tried": model, "kept": MAPPING_MODEL}
+    n_img, n_pts = rec.num_reg_images(), rec.num_points3D()
+    if n_img < MIN_IMAGES or n_pts < MIN_POINTS:
+        decision["reason"] = (f"{n_img} registered photos and {n_pts} points are too few to "
+                              f"constrain {model}'s lens terms (needs {MIN_IMAGES} and {MIN_POINTS})")
+        return rec, decision
+    before = rec.compute_mean_reprojection_error()
+    trial = pycolmap.Reconstruction(rec)
+    old = {cid: cam for cid, cam in rec.cameras.items()}
+    for cid, cam in old.items():
+        trial.cameras[cid] = convert(cam, model)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.print_summary = False
+    pycolmap.bundle_adjustment(trial, opts)
+    after = trial.compute_mean_reprojection_error()
+    decision.update(reprojection_error_px={MAPPING_MODEL: round(before, 4), model: round(after, 4)})
+    for cid, cam in trial.cameras.items():
+        why = insane(old[cid], cam)
+        if why:
+            decision["reason"] = f"camera {cid}: {why}, not a plausible lens"
+            return rec, decision
+    if not after <= before or trial.num_reg_images() < n_img:
+        decision["reason"] = f"{model} did not lower the reprojection error ({before:.3f} -> {after:.3f} px)"
+        return rec, decision
+    decision.update(kept=model, reason=f"well constrained and sane; reprojection error "
+                                       f"{before:.3f} -> {after:.3f} px")
+    return trial, decision

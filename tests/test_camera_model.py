@@ -1,0 +1,58 @@
+"""The auto camera model: SIMPLE_RADIAL for mapping, OPENCV only where it is safe."""
+
+import json
+
+import pycolmap
+import pytest
+
+from drkf_sfm.sfm import camera_model
+
+
+def _opencv(fx, fy, k1=0.0, k2=0.0, p1=0.0, p2=0.0):
+    cam = pycolmap.Camera.create_from_model_name(1, "OPENCV", fx, 1600, 1200)
+    params = list(cam.params)
+    params[1], params[4:] = fy, [k1, k2, p1, p2]
+    cam.params = params
+    return cam
+
+
+def test_sanity_bounds():
+    before = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 1160.0, 1600, 1200)
+    assert camera_model.insane(before, _opencv(1165, 1163, -0.02, 0.01, 0.0015, 0.004)) is None
+    assert "fx/fy" in camera_model.insane(before, _opencv(2638, 2964))
+    assert "focal moved" in camera_model.insane(before, _opencv(2320, 2318))
+    assert "radial" in camera_model.insane(before, _opencv(1160, 1160, -0.84, 34.6))
+    assert "tangential" in camera_model.insane(before, _opencv(1160, 1160, p1=0.03))
+
+
+def test_convert_keeps_focal_principal_point_and_k1():
+    cam = pycolmap.Camera.create_from_model_name(3, "SIMPLE_RADIAL", 1160.0, 1600, 1200)
+    cam.params = [1160.0, 801.0, 598.0, -0.03]
+    new = camera_model.convert(cam, "OPENCV")
+    assert new.model.name == "OPENCV" and new.camera_id == 3
+    assert list(new.params) == pytest.approx([1160.0, 1160.0, 801.0, 598.0, -0.03, 0, 0, 0])
+
+
+def test_refine_a_real_model(caliterra_recon):
+    """The 8-photo real model: refining it never loses photos; whatever is kept says why, and an
+    OPENCV result is sane and no worse."""
+    rec = pycolmap.Reconstruction(str(caliterra_recon["out"] / "sparse" / "0"))
+    report = json.loads((caliterra_recon["out"] / "report.json").read_text())
+    assert report["camera_model"]["kept"] in ("SIMPLE_RADIAL", "OPENCV") and report["camera_model"]["reason"]
+    simple = pycolmap.Reconstruction(rec)
+    for cid, cam in list(simple.cameras.items()):
+        if cam.model.name != "SIMPLE_RADIAL":
+            simple.cameras[cid] = camera_model.convert(cam, "SIMPLE_RADIAL")
+    kept, decision = camera_model.refine(simple)
+    assert kept.num_reg_images() == rec.num_reg_images()
+    if decision["kept"] == "OPENCV":
+        errs = decision["reprojection_error_px"]
+        assert errs["OPENCV"] <= errs["SIMPLE_RADIAL"]
+        for cid, cam in kept.cameras.items():
+            assert camera_model.insane(simple.cameras[cid], cam) is None
+
+
+def test_too_few_photos_keep_simple_radial():
+    rec = pycolmap.Reconstruction()
+    kept, decision = camera_model.refine(rec)
+    assert kept is rec and decision["kept"] == "SIMPLE_RADIAL" and "too few" in decision["reason"]
