@@ -14,20 +14,7 @@ from pathlib import Path
 
 import pycolmap
 
-
-def convert(cam: pycolmap.Camera, model: str) -> pycolmap.Camera:
-    """``cam`` (any model with f, cx, cy first) as ``model``, extra terms zero except k1."""
-    new = pycolmap.Camera.create_from_model_name(cam.camera_id, model, cam.mean_focal_length(),
-                                                 cam.width, cam.height)
-    new.principal_point_x, new.principal_point_y = cam.principal_point_x, cam.principal_point_y
-    src = dict(zip(cam.params_info.split(", "), cam.params))
-    names = new.params_info.split(", ")
-    key = "k1" if "k1" in names else ("k" if "k" in names else None)
-    if key is not None:
-        params = list(new.params)
-        params[names.index(key)] = float(src.get("k1", src.get("k", 0.0)))
-        new.params = params
-    return new
+from ...sfm.camera_model import convert
 
 
 def rerun(model_dir: Path, model: str
