@@ -63,6 +63,9 @@ class TrainConfig:
     teacher: str = ""  # weights of the trained base model ("mofa" stages)
     teacher_targets: str = ""  # folder of stored peer-teacher targets ("peer" stages)
     teacher_scales: list = field(default_factory=lambda: list(TEACHER_SCALES))
+    # zoom of view 0 relative to the photo, and of view 1 relative to view 0 (data.HomographyPairs)
+    base_scale: list = field(default_factory=lambda: [0.4, 1.0])
+    scale_range: list = field(default_factory=lambda: [0.6, 1.5])
     desc_head: str = "dense"  # or "point" (NetConfig)
     stages: list = field(default_factory=list)  # network widths; empty: NetConfig's default
     init: str = ""  # optional weights to start from
@@ -108,9 +111,11 @@ class Trainer:
             if not cfg.teacher_targets:
                 raise ValueError(f"stage {cfg.stage} needs --teacher-targets (pipelines/teacher_targets.py)")
             self.data = DistillPairs(images, TargetStore(Path(cfg.teacher_targets)), cfg.teacher_scales,
-                                     crop=cfg.crop, seed=cfg.seed)
+                                     crop=cfg.crop, seed=cfg.seed, base_scale=tuple(cfg.base_scale),
+                                     scale_range=tuple(cfg.scale_range))
         else:
-            self.data = HomographyPairs(images, crop=cfg.crop, seed=cfg.seed)
+            self.data = HomographyPairs(images, crop=cfg.crop, seed=cfg.seed, base_scale=tuple(cfg.base_scale),
+                                        scale_range=tuple(cfg.scale_range))
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self._lr_factor)
         self.step_idx = 0
