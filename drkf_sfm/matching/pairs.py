@@ -71,25 +71,79 @@ def wgs84_to_ecef(lat_lon_alt: np.ndarray) -> np.ndarray:
                      (n * (1 - e2) + h) * np.sin(lat)], -1)
 
 
+def _brute_neighbors(xyz: np.ndarray, k: int, radius_m: float | None) -> list[tuple[int, int]]:
+    """The n x n reference of ``nearest_neighbors`` (tests compare the two; small n only)."""
+    d2 = ((xyz[:, None, :] - xyz[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    if radius_m is not None:
+        d2[d2 > radius_m ** 2] = np.inf
+    pairs = set()
+    for i, row in enumerate(np.argsort(d2, axis=1, kind="stable")[:, :k]):
+        pairs.update((min(i, int(j)), max(i, int(j))) for j in row if np.isfinite(d2[i, j]))
+    return sorted(pairs)
+
+
 def nearest_neighbors(xyz: np.ndarray, num_neighbors: int | None, radius_m: float | None,
                       chunk: int = 256) -> list[tuple[int, int]]:
-    """Index pairs (i < j) where j is among the k nearest of i (or i of j), within the radius."""
+    """Index pairs (i < j) where j is among the k nearest of i (or i of j), within the radius.
+
+    Exact, in O(n k) memory and about O(n log n + n k) time (no n x n matrix): queries are
+    taken in spatially compact chunks (sorted along the widest axis, then in slabs along the
+    next), each against only the points inside its bounding box grown by a margin; a query
+    whose k-th neighbour is farther than the margin (it might have missed a closer point) is
+    redone with twice the margin. Ties are broken by the lower index.
+    """
+    xyz = np.asarray(xyz, np.float64)
     n = len(xyz)
     k = n - 1 if not num_neighbors else min(num_neighbors, n - 1)
-    pairs = set()
-    for i0 in range(0, n, chunk):
-        d2 = ((xyz[i0:i0 + chunk, None, :] - xyz[None, :, :]) ** 2).sum(-1)
-        d2[np.arange(len(d2)), np.arange(i0, i0 + len(d2))] = np.inf
-        if radius_m is not None:
-            d2[d2 > radius_m ** 2] = np.inf
-        if k <= 0:
-            continue
-        nn = np.argpartition(d2, k - 1, axis=1)[:, :k]  # k <= n - 1
-        for r, row in enumerate(nn):
-            i = i0 + r
-            for j in row[np.isfinite(d2[r, row])]:
-                pairs.add((min(i, int(j)), max(i, int(j))))
-    return sorted(pairs)
+    if n < 2 or k <= 0:
+        return []
+    extent = xyz.max(0) - xyz.min(0)
+    axes = np.argsort(-extent)
+    a0, a1 = axes[0], axes[1]
+    # margin guess from the density on the two widest axes: k neighbours in a disc
+    area = max(extent[a0] * extent[a1], extent[a0] * 1e-3, 1e-12)
+    guess = 1.5 * np.sqrt(k * area / (np.pi * n)) + 1e-9
+    by_x = np.argsort(xyz[:, a0], kind="stable")
+    xs = xyz[by_x, a0]
+    # chunks: slabs along the widest axis, each sorted along the second one
+    slab = max(chunk, int(np.sqrt(n * chunk)))
+    order = np.concatenate([s[np.argsort(xyz[s, a1], kind="stable")]
+                            for s in np.array_split(by_x, max(1, -(-n // slab)))])
+    found_i, found_j = [], []
+    for start in range(0, n, chunk):
+        queries = order[start:start + chunk]
+        margin = radius_m if (radius_m is not None and not num_neighbors) else guess
+        while len(queries):
+            q = xyz[queries]
+            lo, hi = q.min(0) - margin, q.max(0) + margin
+            span = by_x[np.searchsorted(xs, lo[a0], "left"):np.searchsorted(xs, hi[a0], "right")]
+            cand = np.sort(span[np.all((xyz[span] >= lo) & (xyz[span] <= hi), axis=1)])
+            d2 = ((q[:, None, :] - xyz[None, cand, :]) ** 2).sum(-1)
+            d2[cand[None, :] == queries[:, None]] = np.inf
+            kk = min(k, len(cand) - 1)
+            nn = np.argsort(d2, axis=1, kind="stable")[:, :kk]  # cand sorted: ties by index
+            dn = np.take_along_axis(d2, nn, 1)
+            complete = len(cand) == n
+            # exact when the k-th neighbour lies within the margin (or all points were seen)
+            if complete:
+                ok = np.ones(len(queries), bool)
+            elif kk == k:
+                ok = dn[:, -1] <= margin ** 2
+            else:  # fewer candidates than k: grow the margin
+                ok = np.zeros(len(queries), bool)
+            if radius_m is not None:
+                dn = np.where(dn <= radius_m ** 2, dn, np.inf)
+                if not complete and margin >= radius_m:
+                    ok[:] = True  # every point within the radius was a candidate
+            rows, cols = np.nonzero(np.isfinite(dn) & ok[:, None])
+            found_i.append(queries[rows])
+            found_j.append(cand[nn[rows, cols]])
+            queries = queries[~ok]
+            margin *= 2
+    i, j = np.concatenate(found_i), np.concatenate(found_j)
+    codes = np.unique(np.minimum(i, j) * n + np.maximum(i, j))
+    return [(int(c // n), int(c % n)) for c in codes]
 
 
 def from_gps(image_dir: Path, names: list[str], num_neighbors: int | None = 20,

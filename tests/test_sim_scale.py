@@ -1,0 +1,44 @@
+"""Scale path: GPS pairs by a chunked exact neighbour search equal the n x n reference and
+need no n x n matrix."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from drkf_sfm.matching.pairs import _brute_neighbors, nearest_neighbors
+
+
+@pytest.mark.parametrize("layout", ["blob", "corridor", "grid"])
+def test_neighbours_equal_the_dense_reference(layout):
+    rng = np.random.default_rng(1)
+    for trial in range(12):
+        n = int(rng.integers(2, 400))
+        if layout == "blob":
+            xyz = rng.normal(size=(n, 3)) * [100, 50, 0]
+        elif layout == "corridor":  # 1-D: the density guess is far off, margins must grow
+            xyz = np.c_[rng.uniform(0, 3000, n), rng.normal(0, 2, n), np.zeros(n)]
+        else:  # exact ties everywhere: broken by index, as the reference does
+            g = np.arange(n)
+            xyz = np.c_[(g % 13) * 10.0, (g // 13) * 20.0, np.zeros(n)]
+        k = int(rng.choice([1, 4, 20]))
+        radius = None if trial % 3 else float(rng.uniform(5, 80))
+        got = nearest_neighbors(xyz, k, radius, chunk=int(rng.choice([5, 64])))
+        assert got == _brute_neighbors(xyz, min(k, n - 1), radius), (layout, n, k, radius)
+    xyz = rng.normal(size=(300, 3)) * [50, 50, 0]
+    assert nearest_neighbors(xyz, None, 20.0) == _brute_neighbors(xyz, 299, 20.0)
+
+
+def test_neighbours_memory_is_linear():
+    """20,000 positions: an n x n float64 matrix would be 3.2 GB; the search stays far below."""
+    rng = np.random.default_rng(0)
+    n = 20_000
+    xyz = np.c_[rng.uniform(0, 5000, n), rng.uniform(0, 4000, n), np.zeros(n)]
+    tracemalloc.start()
+    pairs = nearest_neighbors(xyz, 20, None)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert 20 * n // 2 <= len(pairs) <= 20 * n
+    assert peak < 150e6, peak
