@@ -18,7 +18,7 @@ import pytest
 from drkf_sfm import cli, export
 from drkf_sfm.errors import UserError
 from drkf_sfm.export import crs as crs_mod
-from drkf_sfm.export import html_report, kml, las, survey
+from drkf_sfm.export import geojson, html_report, kml, las, survey
 from drkf_sfm.sfm import exif, georef
 
 from conftest import CALITERRA, CALITERRA_SUBSET, load_pipeline  # noqa: E402
@@ -363,3 +363,22 @@ def test_a_failing_export_does_not_lose_the_run(out, tmp_path, monkeypatch, capl
         assert name in listed, name
     with pytest.raises(RuntimeError, match="disk on fire"):
         export.write_all(copy, strict=True)
+
+
+@needs_data
+def test_a_fix_without_altitude_gets_georefs_fill(out, caliterra_recon, monkeypatch):
+    real = exif.read_gps
+
+    def no_alt(path):
+        g = real(path)
+        return (g[0], g[1], None) if Path(path).name == CALITERRA_SUBSET[0] else g
+
+    monkeypatch.setattr(survey.exif, "read_gps", no_alt)
+    s = survey.load(out, caliterra_recon["images"])
+    alts = [real(caliterra_recon["images"] / n)[2] for n in CALITERRA_SUBSET[1:]]
+    p = s.photos[0]
+    assert p.name == CALITERRA_SUBSET[0] and not p.gps_alt_known
+    assert p.gps[2] == pytest.approx(float(np.median(alts)))
+    props = geojson.properties(p, s)
+    assert props["gps_alt_m"] is None and props["gps_lat"] == pytest.approx(p.gps[0])
+    assert kml.build(s) is not None and html_report.build(s)

@@ -134,7 +134,8 @@ def _why(p: Photo, have_features: set[str] | None, in_database: bool,
          other_model: str | None) -> str:
     """The first stage at which the photo dropped out, in words a pilot can act on."""
     if have_features is not None and p.name not in have_features:
-        return "no features: the photo could not be read or is too small"
+        return ("no features: the photo could not be read or is too small (or it was added "
+                "to the folder after the run)")
     if not in_database:
         return "not in the COLMAP database (left out before mapping)"
     if other_model:
