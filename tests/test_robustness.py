@@ -200,11 +200,11 @@ def test_features_of_another_conf_are_not_mixed(tmp_path, capsys):
 
 def test_features_of_other_weights_or_library_are_not_mixed(tmp_path, capsys, monkeypatch):
     """Same conf name, other weights or library release (an upgrade): the file is not extended."""
-    from drkf_sfm.features import extractors
+    from drkf_sfm.features.extractors.sift import SIFT as SiftExtractor
     d = tmp_path / "images"
     _strip(d, 2)
     assert _run(["extract", d, "-o", tmp_path / "f.h5", *SIFT]) == 0
-    monkeypatch.setattr(extractors, "conf_version", lambda name: "cv99.0.0")
+    monkeypatch.setattr(SiftExtractor, "version", classmethod(lambda cls, conf: "cv99.0.0"))
     line = _one_line_error(capsys, ["extract", d, "-o", tmp_path / "f.h5", *SIFT])
     assert "model.version: cv" in line and "-> cv99.0.0" in line and "--overwrite" in line
 
