@@ -382,3 +382,23 @@ def test_a_fix_without_altitude_gets_georefs_fill(out, caliterra_recon, monkeypa
     props = geojson.properties(p, s)
     assert props["gps_alt_m"] is None and props["gps_lat"] == pytest.approx(p.gps[0])
     assert kml.build(s) is not None and html_report.build(s)
+
+
+def test_diagnosis_groups_the_left_out_photos_by_reason(tmp_path):
+    from drkf_sfm.export.survey import Photo, Survey, diagnosis
+
+    photos = [Photo("a.jpg", registered=True), Photo("b.jpg", registered=True),
+              Photo("c.jpg", why="no verified matches with any other photo (no overlap, ...)"),
+              Photo("d.jpg", why="no verified matches with any other photo (no overlap, ...)"),
+              Photo("e.jpg", why="no features: the photo could not be read")]
+    line = diagnosis(Survey(tmp_path, None, {}, None, None, photos))
+    assert line.startswith("2 of 5 photos registered; not registered: 2 no verified matches with any "
+                           "other photo; 1 no features")
+    assert diagnosis(Survey(tmp_path, None, {}, None, None, photos[:2])) == "2 of 2 photos registered"
+
+
+def test_report_json_says_why_photos_were_left_out(caliterra_recon):
+    report = json.loads((caliterra_recon["out"] / "report.json").read_text())
+    assert report["diagnosis"].startswith(f"{report['registered']} of ")
+    assert set(report.get("unregistered_images", [])) <= set(report["left_out"])
+    assert len(report["left_out"]) == report["images"] - report["registered"]

@@ -63,6 +63,18 @@ def log_outputs(output_dir: str | Path) -> None:
                     _size(output_dir / n) / 1e3)
 
 
+def _record_left_out(output_dir: Path, survey, line: str) -> None:
+    """report.json gets why each left-out photo was left out, and the one-line diagnosis."""
+    path = output_dir / "report.json"
+    try:
+        report = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return
+    report["left_out"] = {p.name: p.why for p in survey.photos if not p.registered}
+    report["diagnosis"] = line
+    atomic.write_json(path, report, indent=2)
+
+
 def write_all(output_dir: str | Path, image_dir: str | Path | None = None,
               crs: str | None = None, strict: bool = False) -> list[Path]:
     """Write every export of a reconstruct output folder; returns the files written.
@@ -92,6 +104,7 @@ def write_all(output_dir: str | Path, image_dir: str | Path | None = None,
         return []
 
     written: list[Path] = []
+    _record_left_out(output_dir, survey, survey_mod.diagnosis(survey))
 
     def attempt(label: str, fn: Callable[[], Path | None]) -> None:
         logger.info("[export] %s", label)

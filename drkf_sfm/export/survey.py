@@ -230,3 +230,18 @@ def point_arrays(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
         out["error"][k] = p.error
         out["track_length"][k] = min(p.track.length(), np.iinfo(np.uint16).max)
     return out
+
+
+def diagnosis(survey: Survey) -> str:
+    """One line a pilot can act on: how many photos registered, and why the others did not,
+    grouped by the stage where they dropped out."""
+    left = [p for p in survey.photos if not p.registered]
+    line = f"{len(survey.photos) - len(left)} of {len(survey.photos)} photos registered"
+    if not left:
+        return line
+    groups: dict[str, int] = {}
+    for p in left:
+        key = p.why.split(" (")[0].split(":")[0]
+        groups[key] = groups.get(key, 0) + 1
+    parts = [f"{n} {key[0].lower() + key[1:]}" for key, n in sorted(groups.items(), key=lambda kv: -kv[1])]
+    return f"{line}; not registered: " + "; ".join(parts) + " (each photo's reason: report.json, report.html)"

@@ -58,6 +58,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "GlobalPipelineOptions, HierarchicalPipelineOptions), e.g. "
                         "mapper.init_min_num_inliers=50 (repeatable)")
     p.add_argument("--overwrite", action="store_true", help="redo every stage")
+    from ..executor import add_arguments
+
+    add_arguments(p, workers=False)
     _add_common(p)
     _add_vertical(p)
     p.set_defaults(func=_reconstruct)
@@ -99,14 +102,25 @@ def _reconstruct(args: argparse.Namespace) -> int:
         use_priors=not args.no_priors, verbose=args.verbose, overwrite=args.overwrite,
         camera_mode=args.camera_mode, camera_model=args.camera_model,
         gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical,
-        mapper=args.mapper, mapper_options=_parse_options(args.mapper_option))
+        mapper=args.mapper, mapper_options=_parse_options(args.mapper_option),
+        executor=args.executor, cluster=args.cluster)
     rec = reconstruct.main(conf, args.images, args.output)
+    line = _diagnosis(args.output)
     if rec is None:
         print("drkf-sfm reconstruct: no model could be built; see report.json")
         return 1
-    print(f"{rec.num_reg_images()} images registered, {rec.num_points3D()} points -> "
-          f"{args.output / 'sparse' / '0'}")
+    print(f"{line or str(rec.num_reg_images()) + ' images registered'}, {rec.num_points3D()} points "
+          f"-> {args.output / 'sparse' / '0'}")
     return 0
+
+
+def _diagnosis(output_dir: Path) -> str:
+    import json
+
+    try:
+        return json.loads((output_dir / "report.json").read_text()).get("diagnosis", "")
+    except (OSError, ValueError):
+        return ""
 
 
 def _parse_options(items: list[str]) -> dict:
