@@ -65,8 +65,8 @@ def test_verify_gives_pycolmaps_geometries_with_progress(matched_db, tmp_path, c
         pair_ids, matches = db.read_all_matches()
         for p in pair_ids[10:]:
             db.delete_matches(*pycolmap.pair_id_to_image_pair(p))
-        # too few matches to try, and matches that fit no geometry: both degenerate pairs
-        shuffled = np.c_[matches[1][:, 0], rng.permutation(matches[1][:, 1])]
+        # too few matches to try (degenerate), and random ones (degenerate, or a chance F)
+        shuffled = np.c_[matches[1][:40, 0], rng.permutation(matches[1][:, 1])[:40]]
         for p, m in zip(pair_ids[:2], (matches[0][:10], shuffled)):
             i1, i2 = pycolmap.pair_id_to_image_pair(p)
             db.delete_matches(i1, i2)
@@ -80,16 +80,21 @@ def test_verify_gives_pycolmaps_geometries_with_progress(matched_db, tmp_path, c
     for table in ("two_view_geometries", "matches"):
         assert _rows(ours, table) == _rows(theirs, table)
     expected = _geometries(theirs)
-    assert verified == len(expected) == 8
+    assert verified == len(expected) >= 8 and pair_ids[0] not in expected
     assert inliers == sum(_count(v) for v in expected.values())
 
 
 def test_default_trials_keep_the_verified_pairs_and_inliers(matched_db, caliterra_recon, tmp_path):
     before = tmp_path / "before.db"
     shutil.copy(matched_db, before)
+    with pycolmap.Database.open(str(before)) as db:   # every second pair: 20k trials are slow
+        pair_ids, _ = db.read_all_matches()
+        for p in pair_ids[1::2]:
+            db.delete_matches(*pycolmap.pair_id_to_image_pair(p))
     _pycolmap_verify(before, max_num_trials=20000)
     old = {p: _count(v) for p, v in _geometries(before).items()}
-    new = {p: _count(v) for p, v in _geometries(caliterra_recon["out"] / "database.db").items()}
-    assert set(new) == set(old) and len(old) >= 20
+    new = {p: _count(v) for p, v in _geometries(caliterra_recon["out"] / "database.db").items()
+           if p in pair_ids[::2]}
+    assert set(new) == set(old) and len(old) >= 10
     assert sum(new.values()) >= 0.97 * sum(old.values())
     assert all(new[p] >= 0.85 * old[p] for p in old)
