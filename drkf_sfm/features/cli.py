@@ -26,12 +26,18 @@ def register(subparsers) -> None:
     p.add_argument("--max-keypoints", type=int, default=4096, help="keypoints per image (default 4096)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     p.add_argument("--overwrite", action="store_true", help="start the file afresh")
+    from ..executor import add_arguments
+
+    add_arguments(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..executor import get_executor
     from .extract import main
 
-    main(args.features, args.images, args.output, resize_max=args.resize_max or None,
-         max_keypoints=args.max_keypoints, device=args.device, overwrite=args.overwrite)
+    with get_executor(args.executor, args.cluster, args.workers) as executor:
+        main(args.features, args.images, args.output, resize_max=args.resize_max or None,
+             max_keypoints=args.max_keypoints, device=args.device, overwrite=args.overwrite,
+             executor=executor)
     return 0

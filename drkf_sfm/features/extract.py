@@ -77,13 +77,14 @@ def resolve_conf(conf: str | dict, max_keypoints: int | None = None,
 
 def main(conf: str | dict, image_dir: Path, export_path: Path, image_list: list[str] | None = None,
          resize_max: int | None | str = "default", max_keypoints: int | None = None,
-         device: str = "auto", overwrite: bool = False) -> Path:
+         device: str = "auto", overwrite: bool = False, executor=None) -> Path:
     """Extract features ``conf`` (a name from ``confs``, a ``.pt`` path or a conf dict) for the
     images of ``image_dir`` into ``export_path`` (hloc: ``extract_features.main``).
 
     ``resize_max`` / ``max_keypoints`` override the conf's. ``image_list``: names relative to
     ``image_dir`` (default: every image found). Unreadable or too small images are skipped with
-    one warning each; returns ``export_path``.
+    one warning each; returns ``export_path``. ``executor`` (``drkf_sfm.executor``): compute
+    on a cluster's workers; this process still writes the file, in the same order.
     """
     image_dir, feature_path = Path(image_dir), Path(export_path)
     if max_keypoints is not None and max_keypoints < 1:
@@ -111,9 +112,19 @@ def main(conf: str | dict, image_dir: Path, export_path: Path, image_list: list[
         extractor = _Lazy(cfg["model"], device)
         skipped = 0
         with logging_redirect_tqdm():
-            for name in tqdm(todo, desc=f"extract {cfg['output']}", unit="img"):
-                if not _extract_one(extractor, f, image_dir, name, resize_max):
-                    skipped += 1
+            if executor is not None and executor.name != "local":
+                from ..executor.tasks import extract_results
+
+                results = extract_results(executor, cfg["model"], image_dir, todo, resize_max,
+                                          device)
+                for name, item in tqdm(results, total=len(todo), unit="img",
+                                       desc=f"extract {cfg['output']} ({executor.name})"):
+                    if not _write_one(f, name, item):
+                        skipped += 1
+            else:
+                for name in tqdm(todo, desc=f"extract {cfg['output']}", unit="img"):
+                    if not _extract_one(extractor, f, image_dir, name, resize_max):
+                        skipped += 1
         if skipped:
             logger.warning(f"warning: skipped {skipped} of {len(todo)} images (see above)")
     return feature_path
@@ -132,24 +143,37 @@ class _Lazy:
 
 
 def _extract_one(extractor, f, image_dir: Path, name: str, resize_max: int | None) -> bool:
+    return _write_one(f, name, compute_one(extractor, image_dir, name, resize_max))
+
+
+def _write_one(f, name: str, item: tuple | str) -> bool:
+    """Write what ``compute_one`` returned (or warn why the image is skipped)."""
+    if isinstance(item, str):
+        logger.warning(f"warning: skipping {name}: {item}")
+        return False
+    pred, size, uncertainty = item
+    h5io.write_features(f, name, pred, size, uncertainty=uncertainty)
+    return True
+
+
+def compute_one(extractor, image_dir: Path, name: str, resize_max: int | None
+                ) -> tuple[dict, tuple[int, int], float] | str:
+    """(features, original (w, h), uncertainty) of one image, or why it is skipped; pure
+    computation, so a distributed executor's workers run it too."""
     try:
         image, (w, h) = read_image_reduced(image_dir / name, resize_max)
     except ImageReadError as e:
-        logger.warning(f"warning: skipping {name}: {e.reason}")
-        return False
+        return e.reason
     small = resize_image(image, resize_max)
     del image  # the decoded frame can still be tens of MB
     sh, sw = small.shape
     if min(sh, sw) < MIN_SIDE:
-        logger.warning(f"warning: skipping {name}: {w}x{h} px is smaller than "
-                       f"{MIN_SIDE}x{MIN_SIDE} after resizing to {sw}x{sh}")
-        return False
+        return (f"{w}x{h} px is smaller than {MIN_SIDE}x{MIN_SIDE} after resizing to "
+                f"{sw}x{sh}")
     pred = extractor(small)
     pred["keypoints"] = rescale_keypoints(pred["keypoints"], (w, h), (sw, sh))
     mean_scale = float(np.mean([w / sw, h / sh]))
     if "scales" in pred:  # as hloc: feature sizes grow with the mean factor
         pred["scales"] = np.asarray(pred["scales"], np.float32) * mean_scale
     # hloc's triangulation noise: detector noise (1 px) times the mean resize factor.
-    uncertainty = mean_scale
-    h5io.write_features(f, name, pred, (w, h), uncertainty=uncertainty)
-    return True
+    return pred, (w, h), mean_scale

@@ -47,6 +47,9 @@ def register(subparsers) -> None:
                    help="largest L2 distance between unit descriptors (0..2), e.g. 0.7")
     m.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     m.add_argument("--overwrite", action="store_true", help="start the file afresh")
+    from ..executor import add_arguments
+
+    add_arguments(m)
     m.set_defaults(func=run_match)
 
 
@@ -64,6 +67,9 @@ def run_match(args: argparse.Namespace) -> int:
 
     settings = {k: v for k, v in (("ratio", args.ratio), ("max_distance", args.max_distance))
                 if v is not None}
-    main(make_conf(args.matcher, **settings), args.pairs, args.features, args.output,
-         device=args.device, overwrite=args.overwrite)
+    from ..executor import get_executor
+
+    with get_executor(args.executor, args.cluster, args.workers) as executor:
+        main(make_conf(args.matcher, **settings), args.pairs, args.features, args.output,
+             device=args.device, overwrite=args.overwrite, executor=executor)
     return 0

@@ -42,12 +42,13 @@ CACHE_IMAGES = 64  # prepared feature sets kept in memory; pairs lists revisit i
 
 def main(conf: str | Mapping[str, Any] | None, pairs: str | Path, features: str | Path,
          matches: str | Path | None = None, *, device: str = "auto", overwrite: bool = False,
-         **legacy: Any) -> Path:
+         executor: Any = None, **legacy: Any) -> Path:
     """Match every pair of ``pairs`` with the matcher of ``conf`` into ``matches``; returns it.
 
     ``conf`` is a conf name (``confs.conf_names()``), a conf dict (``{"model": {"name": ...,
     **settings}}``) or None (the default). Pairs whose images have no features (skipped at
-    extraction) are left out with a warning.
+    extraction) are left out with a warning. ``executor`` (``drkf_sfm.executor``): match on
+    a cluster's workers; this process still writes the file, in the same order.
     """
     if isinstance(conf, os.PathLike):  # the old signature: main(features, pairs, matches, ratio=...)
         warnings.warn("match.main(features, pairs, matches, ...) is deprecated; call "
@@ -70,6 +71,15 @@ def main(conf: str | Mapping[str, Any] | None, pairs: str | Path, features: str 
         todo, total = _todo(pair_list, set(h5io.list_names(ff)), mf)
         if not todo:
             logger.info(f"all {total} pairs already in {match_path}")
+            return match_path
+        if executor is not None and executor.name != "local":
+            from ..executor.tasks import match_results
+
+            with logging_redirect_tqdm():
+                for a, b, m0, s0 in tqdm(match_results(executor, conf, feature_path, todo, device),
+                                         total=len(todo), unit="pair",
+                                         desc=f"match {matcher.name} ({executor.name})"):
+                    h5io.write_matches(mf, a, b, m0, s0)
             return match_path
         cache = _FeatureCache(ff, matcher, dev)
         with logging_redirect_tqdm():

@@ -1,4 +1,12 @@
-"""Incremental mapping with pycolmap: database -> the largest model in ``OUT/sparse/0``."""
+"""Mapping with pycolmap: database -> the largest model in ``OUT/sparse/0``.
+
+Three mappers, all pycolmap's own (``MAPPERS``): ``incremental`` (COLMAP's incremental SfM,
+GPS position priors in bundle adjustment), ``global`` (GLOMAP: rotation averaging and global
+positioning, one bundle adjustment; pycolmap 4.2 takes no position priors there) and
+``hierarchical`` (the scene cut into overlapping clusters mapped incrementally, with the
+priors, then merged). Every model is geo-registered afterwards (``reconstruct``), so all
+three end in the same ENU frame.
+"""
 
 from __future__ import annotations
 
@@ -17,6 +25,7 @@ from .database import set_colmap_verbosity
 logger = logging.getLogger(__name__)
 
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin")
+MAPPERS = ("incremental", "global", "hierarchical")
 
 
 def is_complete(model_dir: str | Path) -> bool:
@@ -30,7 +39,8 @@ def is_complete(model_dir: str | Path) -> bool:
         return False
 
 
-def set_options(target: Any, options: Mapping[str, Any]) -> Any:
+def set_options(target: Any, options: Mapping[str, Any],
+                what: str = "pycolmap.IncrementalPipelineOptions") -> Any:
     """Set pycolmap option fields by name (``a.b`` for nested ones); an unknown name is a
     ``UserError`` naming it, not a silent no-op."""
     for key, value in options.items():
@@ -38,7 +48,7 @@ def set_options(target: Any, options: Mapping[str, Any]) -> Any:
         for part in path[:-1]:
             obj = getattr(obj, part, None)
         if obj is None or not hasattr(obj, path[-1]):
-            raise UserError(f"unknown mapper option {key!r} (see pycolmap.IncrementalPipelineOptions)")
+            raise UserError(f"unknown mapper option {key!r} (see {what})")
         try:
             setattr(obj, path[-1], value)
         except (TypeError, ValueError) as e:
@@ -78,35 +88,89 @@ class _Progress:
         self.bar.close()
 
 
+def check_mapper(mapper: str) -> str:
+    if mapper not in MAPPERS:
+        raise UserError(f"mapper must be one of {', '.join(MAPPERS)}, not {mapper!r}")
+    return mapper
+
+
+def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
+                 random_seed: int, num_threads: int, options: Mapping[str, Any],
+                 num_images: int) -> dict:
+    pipeline = pycolmap.IncrementalPipelineOptions(
+        num_threads=num_threads, random_seed=random_seed,
+        use_prior_position=use_priors,
+        use_robust_loss_on_prior_position=use_priors)
+    set_options(pipeline, options)
+    with _Progress(num_images) as progress, logging_redirect_tqdm():
+        return pycolmap.incremental_mapping(
+            str(database_path), str(image_dir), str(work), options=pipeline,
+            initial_image_pair_callback=progress.initial_pair,
+            next_image_callback=progress.next_image)
+
+
+def _global(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
+            random_seed: int, num_threads: int, options: Mapping[str, Any],
+            num_images: int) -> dict:
+    if use_priors:
+        logger.info("[map] the global mapper takes no GPS priors (pycolmap %s); the model is "
+                    "geo-registered to GPS afterwards", pycolmap.__version__)
+    pipeline = pycolmap.GlobalPipelineOptions(num_threads=num_threads, random_seed=random_seed)
+    pipeline.mapper.random_seed = random_seed
+    pipeline.mapper.num_threads = num_threads
+    set_options(pipeline, options, "pycolmap.GlobalPipelineOptions")
+    with logging_redirect_tqdm(), tqdm(total=1, desc="[map] global SfM", unit="run") as bar:
+        models = pycolmap.global_mapping(str(database_path), str(image_dir), str(work),
+                                         options=pipeline)
+        bar.update(1)
+    return models
+
+
+def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
+                  random_seed: int, num_threads: int, options: Mapping[str, Any],
+                  num_images: int) -> dict:
+    pipeline = pycolmap.HierarchicalPipelineOptions(num_threads=num_threads)
+    inc = pipeline.incremental_options
+    inc.random_seed, inc.num_threads = random_seed, num_threads
+    inc.use_prior_position = inc.use_robust_loss_on_prior_position = use_priors
+    set_options(pipeline, options, "pycolmap.HierarchicalPipelineOptions")
+    with logging_redirect_tqdm(), tqdm(total=1, desc="[map] hierarchical SfM", unit="run") as bar:
+        models = pycolmap.hierarchical_mapping(str(database_path), str(image_dir), str(work),
+                                               options=pipeline)
+        bar.update(1)
+    return models
+
+
+_RUNNERS = {"incremental": _incremental, "global": _global, "hierarchical": _hierarchical}
+
+
 def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str | Path,
                 use_priors: bool = True, random_seed: int = 0, num_threads: int = 2,
-                verbose: bool = False, options: Mapping[str, Any] | None = None
-                ) -> pycolmap.Reconstruction | None:
-    """Incremental mapping; writes the largest model to ``model_dir`` and returns it.
+                verbose: bool = False, options: Mapping[str, Any] | None = None,
+                mapper: str = "incremental") -> pycolmap.Reconstruction | None:
+    """Map with ``mapper`` (``MAPPERS``); writes the largest model to ``model_dir`` and
+    returns it.
 
-    ``options`` are set on ``pycolmap.IncrementalPipelineOptions`` by name (nested ones with
-    a dot: ``{"mapper.init_min_num_inliers": 50}``). With ``use_priors`` (and priors in the database) bundle adjustment adds the GPS position
-    priors with a robust loss, and the model comes out in their (ENU) frame. Returns None
-    when nothing could be reconstructed. Other models are left in ``model_dir/../models``.
+    ``options`` are set on the mapper's pycolmap options (Incremental-, Global- or
+    HierarchicalPipelineOptions) by name
+    (nested ones with a dot: ``{"mapper.init_min_num_inliers": 50}``). With ``use_priors``
+    (and priors in the database) the incremental and hierarchical mappers add the GPS position
+    priors to bundle adjustment with a robust loss, and the model comes out in their (ENU)
+    frame. Returns None when nothing could be reconstructed. Other models are left in
+    ``model_dir/../models``.
     """
+    check_mapper(mapper)
     set_colmap_verbosity(verbose)
     model_dir = Path(model_dir)
     work = model_dir.parent / "models"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     use_priors = use_priors and database_has_priors(database_path)
-    pipeline = pycolmap.IncrementalPipelineOptions(
-        num_threads=num_threads, random_seed=random_seed,
-        use_prior_position=use_priors,
-        use_robust_loss_on_prior_position=use_priors)
-    set_options(pipeline, options or {})
     with pycolmap.Database.open(str(database_path)) as db:
         num_images = db.num_images()
-    with _Progress(num_images) as progress, logging_redirect_tqdm():
-        models = pycolmap.incremental_mapping(
-            str(database_path), str(image_dir), str(work), options=pipeline,
-            initial_image_pair_callback=progress.initial_pair,
-            next_image_callback=progress.next_image)
+    models = _RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
+                              random_seed, num_threads, options or {}, num_images)
+    models = {k: m for k, m in (models or {}).items() if m.num_reg_images() > 0}
     if not models:
         logger.warning("Mapping: no model could be built (too few verified matches?).")
         return None
@@ -116,12 +180,16 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         logger.warning("Mapping: the images split into %d models; keeping the largest "
                        "(%d images); the others are in %s.", len(models),
                        rec.num_reg_images(), work)
+        for k, m in models.items():  # global/hierarchical return models without writing them
+            if not (work / str(k)).is_dir():
+                write_model(m, work / str(k))
     write_model(rec, model_dir)
     if len(models) == 1:
         shutil.rmtree(work, ignore_errors=True)
-    logger.info("Mapping: %d images registered, %d points, %.2f px mean reprojection error%s",
-                rec.num_reg_images(), rec.num_points3D(),
-                rec.compute_mean_reprojection_error(), " (GPS priors)" if use_priors else "")
+    logger.info("Mapping (%s): %d images registered, %d points, %.2f px mean reprojection "
+                "error%s", mapper, rec.num_reg_images(), rec.num_points3D(),
+                rec.compute_mean_reprojection_error(),
+                " (GPS priors)" if use_priors and mapper != "global" else "")
     return rec
 
 

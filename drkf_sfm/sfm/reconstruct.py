@@ -64,6 +64,8 @@ class ReconstructConf:
     mapper: str = "incremental"  # incremental | global | hierarchical (mapping.MAPPERS)
     # passed on to the mapper's pycolmap options (e.g. {"min_num_matches": 10})
     mapper_options: dict = field(default_factory=dict)
+    executor: str = "local"  # local | dask | ray: where extraction and matching compute
+    cluster: str | None = None  # the Dask scheduler / Ray head; None: a local cluster
     device: str = "auto"
     verbose: bool = False
     overwrite: bool = False
@@ -80,6 +82,10 @@ class ReconstructConf:
         if self.camera_model not in (camera_models.AUTO, *database.CAMERA_MODELS):
             raise UserError(f"camera model must be auto or one of {', '.join(database.CAMERA_MODELS)}")
         mapping.check_mapper(self.mapper)
+        from ..executor import ENGINES
+
+        if self.executor not in ENGINES:
+            raise UserError(f"--executor must be one of {', '.join(ENGINES)}, not {self.executor!r}")
 
 
 @contextlib.contextmanager
@@ -260,6 +266,7 @@ class _Run:
             for p in (self.paths["pairs"], self.paths["database"]):
                 p.unlink(missing_ok=True)
             shutil.rmtree(out / "sparse", ignore_errors=True)
+        self._executor = None  # started when a stage first needs it (not when resumed)
         self.stages = Stages(out, self.settings)
         if conf.overwrite:
             self.stages.reset()
@@ -270,7 +277,24 @@ class _Run:
                             + ", ".join(f"{k}={old[k]}" for k in changed)
                             + "); pass --overwrite or choose another --output")
 
+    def executor(self):
+        """The distributed executor, or None for in-process work."""
+        if self.conf.executor == "local":
+            return None
+        if self._executor is None:
+            from ..executor import get_executor
+
+            self._executor = get_executor(self.conf.executor, self.conf.cluster)
+        return self._executor
+
     def run(self) -> pycolmap.Reconstruction | None:
+        try:
+            return self._run()
+        finally:
+            if self._executor is not None:
+                self._executor.close()
+
+    def _run(self) -> pycolmap.Reconstruction | None:
         everyone = Survey.load(self.image_dir, self.names)
         usable = self.extract()
         survey = everyone.subset(usable)
@@ -303,7 +327,8 @@ class _Run:
                      c.max_keypoints, c.resize_max)
         self.stages.run("extract", key, lambda: extract.main(
             c.features, self.image_dir, path, image_list=self.names, resize_max=c.resize_max,
-            max_keypoints=c.max_keypoints, device=c.device, overwrite=c.overwrite),
+            max_keypoints=c.max_keypoints, device=c.device, overwrite=c.overwrite,
+            executor=self.executor()),
             outputs=[path], message=f"features of {len(self.names)} images")
         # Later stages only see photos with features: one broken file must neither stop the
         # run nor (having no GPS) switch hundreds of photos to exhaustive pairs.
@@ -358,7 +383,7 @@ class _Run:
         key = digest(self.stages.key("extract"), file_digest(self.paths["pairs"]), self.settings["matcher"])
         self.stages.run("match", key, lambda: matcher.main(
             self.conf.matcher, self.paths["pairs"], self.paths["features"], self.paths["matches"],
-            device=self.conf.device, overwrite=self.conf.overwrite),
+            device=self.conf.device, overwrite=self.conf.overwrite, executor=self.executor()),
             outputs=[self.paths["matches"]],
             message=f"{len(read_pairs(self.paths['pairs']))} pairs")
 

@@ -1,0 +1,176 @@
+"""Where extraction and matching compute: in this process (default), or on a Dask or Ray cluster.
+
+Workers compute shards (a few images, or a run of pairs) and send the arrays back; the stage's
+own process stays the only writer of features.h5 / matches.h5 and writes the results in the
+order a local run would, so the crash-safety and resume scheme of ``features.h5io`` is
+unchanged and the file is byte-identical to a local run (for extractors that compute the same
+bits on any process: OpenCV's are; torch on CPU can differ in the last bit across thread
+counts). A shard lost with a killed worker is recomputed by the engine (Dask reschedules the
+tasks of a dead worker, Ray retries them). A remote cluster must see the image folder and
+features.h5 under the same paths (a shared file system).
+
+Dask is the engine we recommend and test (``[distributed]`` extra): on this 2-core machine a
+2-worker ``LocalCluster`` started in 71 s wall / 3.5 s CPU under load, while Ray's head node
+(GCS + raylet) timed out starting at all; see ``pipelines/bench_scale.py`` for the overhead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from collections import deque
+from itertools import islice
+from typing import Any, Callable, Iterable, Iterator
+
+from ..errors import UserError
+
+logger = logging.getLogger(__name__)
+
+ENGINES = ("local", "dask", "ray")
+INSTALL_HINT = "pip install 'drkf-sfm[distributed]'"
+
+
+class Executor:
+    """In-process execution: ``submit`` defers the call, ``gather`` runs it."""
+
+    name = "local"
+    workers = 1
+
+    def submit(self, fn: Callable, *args: Any) -> Any:
+        return fn, args
+
+    def gather(self, handle: Any) -> Any:
+        fn, args = handle
+        return fn(*args)
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class DaskExecutor(Executor):
+    """A Dask ``Client``: to ``address``, or to a new local cluster of ``workers`` processes."""
+
+    name = "dask"
+
+    def __init__(self, address: str | None = None, workers: int = 2):
+        try:
+            import dask
+            from dask.distributed import Client, LocalCluster
+        except ImportError:
+            raise UserError(f"--executor dask needs Dask: {INSTALL_HINT}") from None
+        # a loaded machine can take a minute to start a worker process: no spurious timeouts
+        dask.config.set({"distributed.comm.timeouts.connect": "300s",
+                         "distributed.comm.timeouts.tcp": "300s",
+                         "distributed.deploy.lost-worker-timeout": "60s"})
+        self.cluster = None
+        if address:
+            try:
+                self.client = Client(address, timeout="120s")
+            except (OSError, TimeoutError) as e:
+                raise UserError(f"cannot reach the Dask scheduler at {address}: {e}") from None
+        else:
+            self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                        dashboard_address=None, silence_logs=logging.ERROR)
+            self.client = Client(self.cluster)
+        self.workers = max(1, len(self.client.scheduler_info().get("workers", {})) or workers)
+
+    def submit(self, fn: Callable, *args: Any) -> Any:
+        # pure=False: every shard is its own task, never deduplicated by Dask
+        return self.client.submit(fn, *args, pure=False, retries=2)
+
+    def gather(self, handle: Any) -> Any:
+        return handle.result()
+
+    def worker_pids(self) -> dict[str, int]:
+        import os
+
+        return self.client.run(os.getpid)
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+class RayExecutor(Executor):
+    """Ray tasks: on the cluster at ``address``, or on a new local one of ``workers`` CPUs."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, workers: int = 2):
+        try:
+            import ray
+        except ImportError:
+            raise UserError(f"--executor ray needs Ray: {INSTALL_HINT} ray") from None
+        self.ray, self.owned = ray, not ray.is_initialized()
+        if self.owned:
+            ray.init(address=address, num_cpus=None if address else workers,
+                     include_dashboard=False, log_to_driver=False)
+        self.workers = max(1, int(ray.cluster_resources().get("CPU", workers)))
+        self._remote: dict[Callable, Any] = {}
+
+    def submit(self, fn: Callable, *args: Any) -> Any:
+        if fn not in self._remote:  # max_retries: a task lost with its worker runs again
+            self._remote[fn] = self.ray.remote(max_retries=3)(fn)
+        return self._remote[fn].remote(*args)
+
+    def gather(self, handle: Any) -> Any:
+        return self.ray.get(handle)
+
+    def close(self) -> None:
+        if self.owned:
+            self.ray.shutdown()
+
+
+def get_executor(name: str = "local", cluster: str | None = None, workers: int = 2) -> Executor:
+    """The executor ``name`` (``ENGINES``); ``cluster``: the scheduler / head address (default:
+    start a local cluster of ``workers`` processes)."""
+    if name not in ENGINES:
+        raise UserError(f"--executor must be one of {', '.join(ENGINES)}, not {name!r}")
+    if name == "local":
+        if cluster:
+            raise UserError("--cluster needs --executor dask or ray")
+        return Executor()
+    return (DaskExecutor if name == "dask" else RayExecutor)(cluster, workers)
+
+
+def ordered(executor: Executor, fn: Callable, shards: Iterable[Any], *args: Any,
+            window: int | None = None) -> Iterator[Any]:
+    """Yield the items of ``fn(shard, *args)`` (a list each) shard by shard, in order.
+
+    At most ``window`` shards are in flight (default 2 per worker), which bounds the results
+    held in memory while an early shard is still computing.
+    """
+    window = window or 2 * executor.workers
+    it = iter(shards)
+    pending = deque(executor.submit(fn, s, *args) for s in islice(it, window))
+    while pending:
+        result = executor.gather(pending.popleft())
+        for s in islice(it, 1):
+            pending.append(executor.submit(fn, s, *args))
+        yield from result
+
+
+def shards(items: list, size: int) -> Iterator[list]:
+    for i in range(0, len(items), size):
+        yield items[i:i + size]
+
+
+def add_arguments(parser: argparse.ArgumentParser, workers: bool = True) -> None:
+    """``--executor``, ``--cluster`` (and ``--workers``) for a sub-command."""
+    parser.add_argument("--executor", choices=ENGINES, default="local",
+                        help="where to compute: this process (default), or a Dask / Ray "
+                             f"cluster ({INSTALL_HINT})")
+    parser.add_argument("--cluster", default=None, metavar="ADDRESS",
+                        help="scheduler (Dask) or head (Ray) address; default: start a local "
+                             "cluster of 2 worker processes")
+    if not workers:
+        return
+    parser.add_argument("--workers", type=int, default=2,
+                        help="processes of a local cluster (default %(default)s)")

@@ -1,0 +1,53 @@
+"""Each mapper (incremental, global, hierarchical) reconstructs a small simulated survey and
+recovers the true poses; every model is geo-registered."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from drkf_sfm.errors import UserError
+from drkf_sfm.sfm import reconstruct
+from drkf_sfm.sim import SimConf, pose_errors, simulate
+
+# 12 photos, 3 strips: small enough for SIFT + all three mappers on 2 cores.
+SURVEY = SimConf(photos=12, texture="procedural", seed=5, overlap=0.75, sidelap=0.6)
+SETTINGS = dict(features="sift", max_keypoints=1024, resize_max=640, num_neighbors=6,
+                camera_model="PINHOLE", device="cpu")
+# hierarchical: force a split into two clusters of this tiny survey, so merging is exercised
+MAPPER_OPTIONS = {"hierarchical": {"clustering_options.leaf_max_num_images": 8,
+                                   "clustering_options.image_overlap": 4}}
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mappers")
+    truth = simulate(SURVEY, root / "survey", progress=False)
+    return {"images": root / "survey" / "images", "truth": truth, "out": root / "out"}
+
+
+@pytest.mark.parametrize("mapper", ["incremental", "global", "hierarchical"])
+def test_mapper_recovers_true_poses(survey, mapper):
+    # One output folder: the first mapper runs every stage, the others only map again.
+    rec = reconstruct.run(survey["images"], survey["out"], mapper=mapper,
+                          mapper_options=MAPPER_OPTIONS.get(mapper, {}), **SETTINGS)
+    assert rec is not None and rec.num_reg_images() == len(survey["truth"].names)
+    err = pose_errors(rec, survey["truth"])
+    # GPS priors (1 m / 2 m noise) and nadir self-calibration bound the accuracy: ~1 % of the
+    # flying height measured, 3 % allowed; rotations within a degree.
+    assert err["position_rel_altitude"]["median"] < 0.03, err
+    assert err["rotation_deg"]["median"] < 1.0, err
+    report = json.loads((survey["out"] / "report.json").read_text())
+    assert report["settings"]["mapper"] == mapper
+    assert report["georegistration"]["registered"], report["georegistration"]
+
+
+def test_unknown_mapper_is_a_user_error(tmp_path):
+    with pytest.raises(UserError, match="mapper must be one of"):
+        reconstruct.ReconstructConf(mapper="magic").check()
+    from drkf_sfm.sfm.mapping import set_options
+    import pycolmap
+
+    with pytest.raises(UserError, match="GlobalPipelineOptions"):
+        set_options(pycolmap.GlobalPipelineOptions(), {"nope": 1}, "pycolmap.GlobalPipelineOptions")
