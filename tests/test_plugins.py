@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import textwrap
@@ -15,7 +14,7 @@ import pytest
 
 from drkf_sfm.features import extract, extractors, h5io
 
-from conftest import CALITERRA, CALITERRA_SUBSET
+from conftest import CALITERRA, CALITERRA_SUBSET, exif_segment
 
 PLUGIN = '''
 """A plugin extractor: OpenCV SIFT with plain L2-normalised descriptors."""
@@ -57,11 +56,18 @@ def plugin_path(tmp_path, monkeypatch) -> Path:
     extractors.registry.cache_clear()
 
 
-def _images(tmp_path: Path, names) -> Path:
+def _images(tmp_path: Path, names, side: int = 640) -> Path:
+    """Downscaled copies (EXIF kept), so the reconstruction is quick."""
+    import cv2
+
     d = tmp_path / "images"
     d.mkdir()
     for n in names:
-        shutil.copy(CALITERRA / n, d / n)
+        img = cv2.imread(str(CALITERRA / n))
+        s = side / max(img.shape[:2])
+        ok, enc = cv2.imencode(".jpg", cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA))
+        enc = enc.tobytes()
+        (d / n).write_bytes(enc[:2] + exif_segment((CALITERRA / n).read_bytes()) + enc[2:])
     return d
 
 

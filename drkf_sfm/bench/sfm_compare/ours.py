@@ -12,6 +12,7 @@ from typing import Any
 from ...errors import UserError
 from ...sfm import reconstruct, report
 from ...sfm.database import DEFAULT_CAMERA_MODEL
+from ...sfm.stages import STATE_FILE, Stages
 from .common import BENCH_FILE, finished, log, read_json
 
 # Stages that ours-no-priors takes over from ours (same photos, features and pairs).
@@ -86,9 +87,7 @@ def _share(src: Path, dst: Path) -> bool:
         return False
     for f in files:
         shutil.copy2(src / f, dst / f)
-    state = read_json(src / "state.json")
-    for k in ("import", "map"):
-        state.pop(k, None)
-    report.write_json(dst / "state.json", state)
+    shutil.copy2(src / STATE_FILE, dst / STATE_FILE)
+    Stages(dst).forget("import", "map")
     log(f"{dst.name}: features, pairs and matches copied from {src.name}")
     return True
