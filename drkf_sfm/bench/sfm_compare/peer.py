@@ -20,6 +20,7 @@ import pycolmap
 
 from ...sfm import exif, georef, mapping, reconstruct, report
 from ...sfm.database import set_colmap_verbosity
+from ...sfm.stages import Stages, digest
 from .common import BENCH_FILE, log, read_json
 
 PEER_MATCHING = ("exhaustive", "spatial")
@@ -28,32 +29,39 @@ MIN_PAIR_INLIERS = 15
 
 
 class _PeerState:
-    """``bench.json`` of a peer run: per finished stage, its timing (kept across resumes)."""
+    """A peer run's stages (``sfm.stages``, keyed by the run's settings: other settings start
+    afresh) and its benchmark record ``bench.json`` (timings kept across resumes)."""
 
     def __init__(self, folder: Path, settings: Mapping[str, Any], overwrite: bool):
         self.path = folder / BENCH_FILE
         self.settings = json.loads(json.dumps(settings))
+        self.key = digest(self.settings)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.stages = Stages(folder, self.settings)
         data = {} if overwrite else read_json(self.path)
-        if data.get("settings") != self.settings:
+        if overwrite or data.get("settings") != self.settings:
             data = {}
+            self.stages.reset()
         self.data: dict[str, Any] = data or {"settings": self.settings, "timings_s": {},
-                                             "done": [], "complete": False}
+                                             "complete": False}
 
     def done(self, stage: str) -> bool:
-        return stage in self.data["done"]
+        return self.stages.done(stage, self.key)
 
     def run(self, stage: str, fn: Callable[[], Any], what: str) -> Any:
         log(f"  [{stage}] {what}")
-        t0 = time.perf_counter()
-        out = fn()
-        self.data["timings_s"][stage] = round(time.perf_counter() - t0, 2)
+        with self.stages.timed(stage):
+            out = fn()
+        self.data["timings_s"][stage] = self.stages.timings[stage]
         log(f"  [{stage}] {self.data['timings_s'][stage]:.1f} s")
         return out
 
     def mark(self, stage: str) -> None:
-        if stage not in self.data["done"]:
-            self.data["done"].append(stage)
+        self.stages.mark(stage, self.key)
         self.save()
+
+    def forget(self, *stages: str) -> None:
+        self.stages.forget(*stages)
 
     def save(self) -> None:
         report.write_json(self.path, self.data)
@@ -153,7 +161,7 @@ def run_peer(image_dir: Path, folder: Path, extract_dir: Path, names: Sequence[s
             pc = pair_counts(db)
             log(f"  [match] {pc['verified']} of {pc['matched']} pairs verified "
                 f"(>= {MIN_PAIR_INLIERS} inliers)")
-            state.data["done"] = ["match"]   # a new database invalidates the model
+            state.forget("map")  # a new database invalidates the model
             state.mark("match")
         if state.done("map") and mapping.is_complete(model_dir):
             rec = pycolmap.Reconstruction(str(model_dir))
