@@ -1,0 +1,45 @@
+"""Scale benchmark: simulated 640x480 surveys through extract, pairs, match (and mapping).
+
+    python pipelines/bench_scale.py --output runs/scale
+    python pipelines/bench_scale.py --sizes 25 50 100 --map-max 100 --executor dask
+
+Per stage and size: wall time, CPU time and peak RSS (each stage a sub-process), the growth
+exponent of each stage, and for sizes up to --map-max the three mappers with their pose error
+against the simulator's truth. Library code: ``drkf_sfm.sim.scale``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import subprocess
+from pathlib import Path
+
+from drkf_sfm.sfm.mapping import MAPPERS
+from drkf_sfm.sim import scale
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--output", type=Path, default=Path("runs/scale"))
+    p.add_argument("--sizes", type=int, nargs="+", default=[100, 500, 2000, 10000])
+    p.add_argument("--map-max", type=int, default=2000,
+                   help="map (all mappers) only the surveys up to this size")
+    p.add_argument("--mappers", nargs="+", choices=MAPPERS, default=list(MAPPERS))
+    p.add_argument("--executor", choices=("dask", "ray"), default=None,
+                   help="also run extract and match on this engine's local cluster")
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    runs: list[scale.StageRun] = []
+    for n in args.sizes:
+        runs += scale.bench_size(n, args.output, args.mappers if n <= args.map_max else [],
+                                 args.executor)
+        scale.write_results(args.output / "results.json", runs,
+                            {"commit": commit, "sizes": args.sizes})
+    print(scale.summary(runs))
+
+
+if __name__ == "__main__":
+    main()
