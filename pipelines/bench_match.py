@@ -53,19 +53,20 @@ def _synthetic(path: Path, n_images: int, n_kp: int, dim: int) -> list[str]:
     return names
 
 
-def _time_pairs(fn, pair_list: list, min_seconds: float, cuda: bool) -> float:
-    """Pairs per second of ``fn(name0, name1)`` over ``pair_list`` (repeated to min_seconds)."""
+def _time_pairs(fn, pair_list: list, min_seconds: float, cuda: bool) -> tuple[float, float]:
+    """(pairs per second, CPU milliseconds per pair) of ``fn(name0, name1)`` over
+    ``pair_list``, repeated to ``min_seconds``. CPU time moves less with the load than wall time."""
     fn(*pair_list[0])
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     sync()
-    done, t0 = 0, time.perf_counter()
+    done, t0, c0 = 0, time.perf_counter(), time.process_time()
     while True:
         for a, b in pair_list:
             fn(a, b)
             done += 1
         sync()
         if time.perf_counter() - t0 >= min_seconds:
-            return done / (time.perf_counter() - t0)
+            return done / (time.perf_counter() - t0), (time.process_time() - c0) / done * 1e3
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,11 +110,11 @@ def main(argv: list[str] | None = None) -> int:
     rows.append((f"{conf['output']} (matcher only)", _time_pairs(
         lambda a, b: matcher.match(prepared[a], prepared[b]), pair_list, args.seconds, cuda)))
     out = tmp / "matches.h5"
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     match.main(conf, pairs_path, features, out, device=str(dev), overwrite=True)
-    stage = time.perf_counter() - t0
+    stage, cpu = time.perf_counter() - t0, time.process_time() - c0
     rows.append((f"match stage, {len(pair_list)} pairs (features.h5 -> matches.h5)",
-                 len(pair_list) / stage))
+                 (len(pair_list) / stage, cpu / len(pair_list) * 1e3)))
 
     rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                          text=True).stdout.strip()
@@ -122,9 +123,9 @@ def main(argv: list[str] | None = None) -> int:
           f"threads; {os.cpu_count()} cores; load average {load} (1/5/15 min)")
     print(f"keypoints per image: {sizes[0]}" + (f"-{sizes[-1]}" if len(sizes) > 1 else "")
           + f"; descriptor size {next(iter(feats.values())).shape[1]}\n")
-    print("| what | pairs/s |\n|---|---:|")
-    for what, rate in rows:
-        print(f"| {what} | {rate:.1f} |")
+    print("| what | pairs/s | CPU ms/pair |\n|---|---:|---:|")
+    for what, (rate, cpu) in rows:
+        print(f"| {what} | {rate:.1f} | {cpu:.0f} |")
     for p in tmp.iterdir():
         p.unlink()
     tmp.rmdir()
