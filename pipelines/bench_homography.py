@@ -5,7 +5,7 @@
 Every available method runs with the same gray images, 4096 keypoints and mutual NN:
 the project confs whose weights are shipped (drkf, rkf, base, mofa), the OpenCV/COLMAP baselines
 (sift, colmap-sift, orb, akaze) and the learned peers if installed (aliked-n16, aliked-n16rot,
-disk, xfeat; see README "Benchmark environment"). Missing ones are listed, not fatal.
+disk, xfeat; see docs/benchmarks.md, "Peer environment"). Missing ones are listed, not fatal.
 Prints a markdown table of MMA@1/3/5/10 per split and method and writes it to ``table.md``
 beside ``results.json`` and ``mma.png``. Generated views are cached, so a rerun is identical
 (and faster); ``--max-images 3`` gives a quick smoke run.

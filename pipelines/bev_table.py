@@ -1,4 +1,4 @@
-"""README tables from ``bev-eval`` results: mAA overall, by source and by rotation range.
+"""The docs/results.md tables from ``bev-eval`` results: mAA overall, by source and by rotation range.
 
     python pipelines/bev_table.py RESULTS [RESULTS ...] [--methods drkf,base,sift] [--ranges]
     python pipelines/bev_table.py --paired CACHE/METHOD_A CACHE/METHOD_B

@@ -4,7 +4,7 @@
 
 Runs are merged method by method (a later file wins); they must share the dataset, seed,
 keypoint budget and pair counts, i.e. the same generated views, or the figure would compare
-different things (``drkf_sfm.bench.plots.merge_runs``). Used for the README's ablation figure,
+different things (``drkf_sfm.bench.plots.merge_runs``). Used for the ablation figure in docs/results.md,
 whose runs were made at different times.
 """
 

@@ -17,7 +17,7 @@ at once).
 drkf_sfm/models/weights/ and writes their model card entries with the held-out validation metric of each run.
 
 Students (drkf, dbase, base-ft) add the keypoint reprojection term (``w_loc``) to L_ori; it
-sharpened held-out keypoint MMA@1 px from 0.18 to 0.27 (README, "Training"). A stage whose
+sharpened held-out keypoint MMA@1 px from 0.18 to 0.27 (docs/results.md, "Training ablation"). A stage whose
 checkpoint was made with other settings is trained again, not resumed.
 
 Recipes: ``cpu`` sizes the run for a 2-core machine (base + drkf about 30 min at 2 threads,
@@ -43,7 +43,7 @@ from drkf_sfm.train.recipe import hardware, model_meta, run_stage, update_card
 from drkf_sfm.train.validate import describe, held_out_metrics
 
 RECIPES = {
-    # base from scratch; students start from base (see README, "Training"); ablation runs are short
+    # base from scratch; students start from base (see docs/method.md, "Stages"); ablation runs are short
     "cpu": dict(base_iterations=2000, student_iterations=600, ablation_iterations=300,
                 batch_size=8, crop=160, threads=2, fine_detector=True, w_loc=1.0),
     "gpu": dict(base_iterations=20000, student_iterations=10000, ablation_iterations=5000,
@@ -53,7 +53,7 @@ RECIPES = {
 
 def stage_plan(recipe: dict, teacher: str) -> dict[str, tuple[str, dict]]:
     """Run name -> (stage, options). ``teacher`` is the trained base weights."""
-    # students add the keypoint reprojection term to L_ori (README, "Training"); base, the
+    # students add the keypoint reprojection term to L_ori (docs/results.md, "Training ablation"); base, the
     # teacher, and the from-scratch fusion ablation are trained without it
     stu = {"iterations": recipe["student_iterations"], "init": teacher, "w_loc": recipe["w_loc"]}
     abl = {"iterations": recipe["ablation_iterations"]}

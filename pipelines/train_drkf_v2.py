@@ -35,8 +35,9 @@ from drkf_sfm.train.validate import describe, held_out_metrics
 
 RECIPES = {
     # cpu: the teacher at scale 1.0 only (its 0.6 level costs a third more teacher time), so the
-    # views stay within 0.55-1.4x of the photo's own scale, where that level is a fair target
-    "cpu": dict(iterations=4000, batch_size=8, crop=224, threads=2, teacher_scales=[1.0],
+    # views stay within 0.55-1.4x of the photo's own scale, where that level is a fair target;
+    # 1,500 iterations take about 80 min on two cores (3.3 s each)
+    "cpu": dict(iterations=1500, batch_size=8, crop=224, threads=2, teacher_scales=[1.0],
                 base_scale=[0.6, 1.0], scale_range=[0.75, 1.4]),
     "gpu": dict(iterations=40000, batch_size=32, crop=256, threads=8, teacher_scales=list(TEACHER_SCALES),
                 base_scale=[0.4, 1.0], scale_range=[0.6, 1.5]),

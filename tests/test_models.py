@@ -222,7 +222,7 @@ def test_shipped_weights_load_and_extract_on_a_real_image(name):
     # Trained, not random: against the same scene shifted by (21, 13) px (not a multiple of the
     # 8-px cell), most mutual matches are correct; a random-weight network gets almost none.
     # (Measured 0.81, 0.97 with a cell-aligned shift; the v1 weights without the full-resolution
-    # detector branch got 0.42: see README, "Known limits".)
+    # detector branch got 0.42: see docs/results.md, "Known limits".)
     def precision(m):
         a = m.extract(x[..., :448, :608], max_keypoints=1024)
         b = m.extract(x[..., 13:461, 21:629], max_keypoints=1024)

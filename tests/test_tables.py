@@ -1,4 +1,4 @@
-"""bench/tables.py: the homography, upsampling and BEV summary tables (the README's format)."""
+"""bench/tables.py: the homography, upsampling and BEV summary tables (the format of docs/results.md)."""
 
 from __future__ import annotations
 

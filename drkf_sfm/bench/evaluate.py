@@ -58,7 +58,7 @@ def default_matcher() -> Matcher:
     return mutual_nn
 
 
-# Every method the README tables report, in table order.
+# Every method the result tables (docs/results.md) report, in table order.
 TABLE_METHODS = ("drkf", "rkf", "base", "mofa", "sift", "colmap-sift", "orb", "akaze",
                  "aliked-n16", "aliked-n16rot", "disk", "xfeat")
 

@@ -52,7 +52,7 @@ def extract_keypoints(
     """Keypoints from dense maps, one dict per batch element.
 
     ``nms_radius`` 2 (a 5x5 window, as ALIKED and DISK use) was chosen on held-out training
-    pairs: keypoint MMA@3 px 0.35 against 0.19 with SuperPoint's radius 4 (README, "Training").
+    pairs: keypoint MMA@3 px 0.35 against 0.19 with SuperPoint's radius 4 (docs/results.md, "Design measurements").
 
     Args:
         scores: (B, 1, H, W) detection scores in [0, 1].

@@ -10,7 +10,7 @@ per cell that pixel-shuffle into a full-resolution score map (the shape the pape
 score distillation uses). Scores are sigmoid(logits). Optionally (``fine_detector``) a small
 full-resolution branch on the first block's features adds to those logits, since the 1/8
 features alone must encode where inside its cell a keypoint lies (XFeat feeds raw pixels to its
-keypoint head for the same reason); the shipped recipe uses it (README, "Training ablation").
+keypoint head for the same reason); the shipped recipe uses it (docs/results.md, "Training ablation").
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ class NetConfig:
     desc_dim: int = 128
     # Full-resolution branch of the detector (see module docstring), on in the shipped recipe:
     # trained from scratch with it, base's held-out keypoint MMA@3 rose from 0.302 / 0.248
-    # (upright / rotated) to 0.342 / 0.296 (README, "Training"; the current model card,
+    # (upright / rotated) to 0.342 / 0.296 (docs/results.md, "Training ablation"; the current model card,
     # re-validated with the same weights, reads 0.345 / 0.294).
     fine_detector: bool = True
     # ``dense``: a 1x1 head on the 1/8 features, sampled bilinearly at keypoints (the first

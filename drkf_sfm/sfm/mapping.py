@@ -20,6 +20,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..errors import UserError
+from . import rescue as rescue_pass
 from .database import set_colmap_verbosity
 
 logger = logging.getLogger(__name__)
@@ -96,7 +97,7 @@ def check_mapper(mapper: str) -> str:
 
 def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
                  random_seed: int, num_threads: int, options: Mapping[str, Any],
-                 num_images: int) -> dict:
+                 num_images: int, input_path: Path | None = None) -> dict:
     pipeline = pycolmap.IncrementalPipelineOptions(
         num_threads=num_threads, random_seed=random_seed,
         use_prior_position=use_priors,
@@ -105,6 +106,7 @@ def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: b
     with _Progress(num_images) as progress, logging_redirect_tqdm():
         return pycolmap.incremental_mapping(
             str(database_path), str(image_dir), str(work), options=pipeline,
+            input_path=str(input_path or ""),
             initial_image_pair_callback=progress.initial_pair,
             next_image_callback=progress.next_image)
 
@@ -147,7 +149,8 @@ _RUNNERS = {"incremental": _incremental, "global": _global, "hierarchical": _hie
 def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str | Path,
                 use_priors: bool = True, random_seed: int = 0, num_threads: int = 2,
                 verbose: bool = False, options: Mapping[str, Any] | None = None,
-                mapper: str = "incremental") -> pycolmap.Reconstruction | None:
+                mapper: str = "incremental", rescue: bool = True,
+                notes: dict[str, Any] | None = None) -> pycolmap.Reconstruction | None:
     """Map with ``mapper`` (``MAPPERS``); writes the largest model to ``model_dir`` and
     returns it.
 
@@ -157,7 +160,9 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     (and priors in the database) the incremental and hierarchical mappers add the GPS position
     priors to bundle adjustment with a robust loss, and the model comes out in their (ENU)
     frame. Returns None when nothing could be reconstructed. Other models are left in
-    ``model_dir/../models``.
+    ``model_dir/../models``. With ``rescue`` (incremental mapper), photos left out get a
+    second pass with relaxed thresholds (``sfm.rescue``); its decision goes to
+    ``notes["rescue"]``.
     """
     check_mapper(mapper)
     set_colmap_verbosity(verbose)
@@ -183,8 +188,21 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         for k, m in models.items():  # global/hierarchical return models without writing them
             if not (work / str(k)).is_dir():
                 write_model(m, work / str(k))
+    if rescue and mapper == "incremental" and rescue_pass.needed(rec, num_images):
+        first_dir = work / "first"
+        write_model(rec, first_dir)
+        second = work / "second"
+        second.mkdir()
+        rec, decision = rescue_pass.second_pass(
+            rec, first_dir, second,
+            lambda out, opts, start: _incremental(Path(database_path), Path(image_dir), out,
+                                                  use_priors, random_seed, num_threads, opts,
+                                                  num_images, input_path=start),
+            options or {})
+        if notes is not None:
+            notes["rescue"] = decision
     write_model(rec, model_dir)
-    if len(models) == 1:
+    if len(models) == 1 and rec.num_reg_images() == num_images:
         shutil.rmtree(work, ignore_errors=True)
     logger.info("Mapping (%s): %d images registered, %d points, %.2f px mean reprojection "
                 "error%s", mapper, rec.num_reg_images(), rec.num_points3D(),

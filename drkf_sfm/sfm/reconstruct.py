@@ -171,10 +171,11 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         rec: pycolmap.Reconstruction | None = pycolmap.Reconstruction(str(model_dir))
     else:
         logger.info("[map] %s mapping%s", mapper, " with GPS priors" if use_priors else "")
+        timer.data.pop("rescue", None)
         with timer.timed("map"):
             rec = mapping.run_mapping(database_path, image_dir, model_dir,
                                       use_priors=use_priors, verbose=verbose,
-                                      options=mapper_options, mapper=mapper)
+                                      options=mapper_options, mapper=mapper, notes=timer.data)
         timer.data.pop("camera_model", None)
         if rec is not None and camera_model == camera_models.AUTO:
             with timer.timed("camera_model"):
@@ -206,8 +207,9 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     with timer.timed("report"):
         report.write_figures(rec, geo, output_dir)
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
-    if "camera_model" in timer.data:
-        rep["camera_model"] = timer.data["camera_model"]
+    for key in ("camera_model", "rescue"):
+        if key in timer.data:
+            rep[key] = timer.data[key]
     report.write_json(output_dir / "report.json", rep)
     logger.info("[report] %s", output_dir / "report.json")
     export.write_all(output_dir, image_dir=image_dir)  # LAS, GeoJSON, KML, HTML; lists outputs

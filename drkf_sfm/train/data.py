@@ -81,7 +81,7 @@ def corner_targets(img: np.ndarray, mask: np.ndarray, max_corners: int) -> np.nd
 
     The detector head is taught to fire on these (see losses.detector_bce): corners are
     rotation-covariant, well localised and cheap, which a self-supervised detector term did not
-    give us in a CPU-sized training budget (README, "Training").
+    give us in a CPU-sized training budget (docs/results.md, "Training ablation").
     """
     target = np.zeros(img.shape, np.float32)
     inner = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0

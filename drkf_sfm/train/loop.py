@@ -21,7 +21,7 @@ from ..models import MOFA, RKFConv2d, build_model, load_model, save_model
 from .data import HomographyPairs, batch, default_train_dirs, load_images
 from .distill_data import DistillPairs
 from .losses import (descriptor_loss, detector_bce, detector_losses, distillation_loss, keypoint_map,
-                     localization_loss, teacher_descriptor_loss, teacher_score_loss)
+                     localization_loss, repeatability_loss, teacher_descriptor_loss, teacher_score_loss)
 from .teacher import TEACHER_SCALES, TargetStore
 
 STAGES = {
@@ -183,7 +183,7 @@ class Trainer:
         # one pass per view: each output's ``describe`` then covers exactly its own batch
         out0, out1 = self.model.dense(img0), self.model.dense(img1)
         terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=cfg.desc_loss, detach_scores=True)}
-        terms["rep"] = cfg.w_rep * detector_losses(out0, out1, H, m0, m1)[0]
+        terms["rep"] = cfg.w_rep * repeatability_loss(out0, out1, H, m0, m1)  # no peakiness: the teacher sets the peaks
         hw = img0.shape[-2:]
         terms["det"] = cfg.w_det * 0.5 * (detector_bce(out0, keypoint_map(kp0, valid0, hw), m0)
                                           + detector_bce(out1, keypoint_map(kp1, valid1, hw), m1))

@@ -11,7 +11,7 @@ terms are available: ``corners`` (default), a per-pixel weighted binary cross-en
 Shi-Tomasi corners of each view (the XFeat approach of teaching the keypoint head a reliable
 detector, here a classical rotation-covariant one), and ``r2d2``, R2D2's self-supervised
 repeatability (cosine similarity of the two warped score maps over local windows) and peakiness
-terms. In our CPU budget r2d2 alone gave poorly repeatable keypoints (README, "Training"); the
+terms. In our CPU budget r2d2 alone gave poorly repeatable keypoints (docs/results.md, "Training ablation"); the
 repeatability term is kept next to the corner term so the two views agree.
 
 ``localization`` (optional, ``w_loc``): a keypoint reprojection loss in the spirit of ALIKED's.
@@ -132,9 +132,9 @@ def descriptor_loss(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor
     return torch.stack(losses).mean()
 
 
-def detector_losses(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor,
-                    window: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
-    """R2D2 repeatability and peakiness losses on the full-resolution score maps."""
+def repeatability_loss(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor,
+                       window: int = 16) -> torch.Tensor:
+    """R2D2 repeatability: 1 - cosine similarity of the two full-resolution score maps, patch by patch."""
     s0, s1 = out0["scores"], out1["scores"]
     b, _, h, w = s0.shape
     ys, xs = torch.meshgrid(torch.arange(h, device=s0.device), torch.arange(w, device=s0.device), indexing="ij")
@@ -148,11 +148,21 @@ def detector_losses(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor
     den = torch.sqrt((F.avg_pool2d(a * a, window) * F.avg_pool2d(c * c, window)).clamp(min=1e-12))
     cover = F.avg_pool2d(valid, window) > 0.5
     cos = (num / den)[cover]
-    rep = 1 - cos.mean() if cos.numel() else s0.sum() * 0
+    return 1 - cos.mean() if cos.numel() else s0.sum() * 0
+
+
+def peakiness_loss(out0: dict, out1: dict, window: int = 16) -> torch.Tensor:
+    """R2D2 peakiness: 1 - (local max - local mean) of each score map, averaged over both views."""
     peak = 0
-    for s in (s0, s1):
+    for s in (out0["scores"], out1["scores"]):
         peak = peak + 1 - (F.max_pool2d(s, window + 1, 1, window // 2) - F.avg_pool2d(s, window + 1, 1, window // 2)).mean()
-    return rep, peak / 2
+    return peak / 2
+
+
+def detector_losses(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor,
+                    window: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
+    """R2D2 repeatability and peakiness losses on the full-resolution score maps."""
+    return repeatability_loss(out0, out1, H, mask0, mask1, window), peakiness_loss(out0, out1, window)
 
 
 def _peak_near(scores: torch.Tensor, xy: torch.Tensor, radius: int = 2) -> torch.Tensor:
