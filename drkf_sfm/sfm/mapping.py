@@ -121,11 +121,7 @@ def _global(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
     pipeline.mapper.random_seed = random_seed
     pipeline.mapper.num_threads = num_threads
     set_options(pipeline, options, "pycolmap.GlobalPipelineOptions")
-    with logging_redirect_tqdm(), tqdm(total=1, desc="[map] global SfM", unit="run") as bar:
-        models = pycolmap.global_mapping(str(database_path), str(image_dir), str(work),
-                                         options=pipeline)
-        bar.update(1)
-    return models
+    return _one_run("global", pycolmap.global_mapping, database_path, image_dir, work, pipeline)
 
 
 def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
@@ -136,9 +132,15 @@ def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: 
     inc.random_seed, inc.num_threads = random_seed, num_threads
     inc.use_prior_position = inc.use_robust_loss_on_prior_position = use_priors
     set_options(pipeline, options, "pycolmap.HierarchicalPipelineOptions")
-    with logging_redirect_tqdm(), tqdm(total=1, desc="[map] hierarchical SfM", unit="run") as bar:
-        models = pycolmap.hierarchical_mapping(str(database_path), str(image_dir), str(work),
-                                               options=pipeline)
+    return _one_run("hierarchical", pycolmap.hierarchical_mapping, database_path, image_dir, work,
+                    pipeline)
+
+
+def _one_run(name: str, mapping_fn: Any, database_path: Path, image_dir: Path, work: Path,
+             pipeline: Any) -> dict:
+    """A mapper without per-image callbacks: one step of progress for the whole run."""
+    with logging_redirect_tqdm(), tqdm(total=1, desc=f"[map] {name} SfM", unit="run") as bar:
+        models = mapping_fn(str(database_path), str(image_dir), str(work), options=pipeline)
         bar.update(1)
     return models
 
@@ -188,10 +190,9 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         for k, m in models.items():  # global/hierarchical return models without writing them
             if not (work / str(k)).is_dir():
                 write_model(m, work / str(k))
-    if rescue and mapper == "incremental" and rescue_pass.needed(rec, num_images):
-        first_dir = work / "first"
+    if rescue and mapper == "incremental" and rec.num_reg_images() < num_images:
+        first_dir, second = work / "first", work / "second"
         write_model(rec, first_dir)
-        second = work / "second"
         second.mkdir()
         rec, decision = rescue_pass.second_pass(
             rec, first_dir, second,
@@ -199,10 +200,12 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
                                                   use_priors, random_seed, num_threads, opts,
                                                   num_images, input_path=start),
             options or {})
+        shutil.rmtree(first_dir)  # the kept model is written to model_dir below
+        shutil.rmtree(second)
         if notes is not None:
             notes["rescue"] = decision
     write_model(rec, model_dir)
-    if len(models) == 1 and rec.num_reg_images() == num_images:
+    if len(models) == 1:
         shutil.rmtree(work, ignore_errors=True)
     logger.info("Mapping (%s): %d images registered, %d points, %.2f px mean reprojection "
                 "error%s", mapper, rec.num_reg_images(), rec.num_points3D(),

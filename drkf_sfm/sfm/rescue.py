@@ -36,10 +36,6 @@ def summary(rec: pycolmap.Reconstruction) -> dict[str, Any]:
             "reprojection_error_px": round(rec.compute_mean_reprojection_error(), 4)}
 
 
-def needed(rec: pycolmap.Reconstruction, num_images: int) -> bool:
-    return rec.num_reg_images() < num_images
-
-
 def second_pass(first: pycolmap.Reconstruction, first_dir: Path, work: Path,
                 run: Callable[[Path, Mapping[str, Any], Path], dict],
                 options: Mapping[str, Any]) -> tuple[pycolmap.Reconstruction, dict[str, Any]]:
