@@ -19,6 +19,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import drkf_sfm  # noqa: F401  (before pycolmap: see drkf_sfm/_zlib.py)
 import pycolmap
 
 from drkf_sfm.bench.sfm_compare.camera_models import rerun

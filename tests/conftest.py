@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+import drkf_sfm  # noqa: F401  (before any test imports pycolmap: drkf_sfm/_zlib.py)
+
 _REPO = Path(__file__).resolve().parents[1]
 SHARED = next((p / "shared" for p in _REPO.parents if (p / "shared" / "datasets").is_dir()),
               _REPO.parent / "shared")
