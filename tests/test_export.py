@@ -19,6 +19,7 @@ from drkf_sfm import cli, export
 from drkf_sfm.errors import UserError
 from drkf_sfm.export import crs as crs_mod
 from drkf_sfm.export import geojson, html_report, kml, las, survey
+from drkf_sfm.export.survey import focus_box, in_box
 from drkf_sfm.sfm import exif, georef
 
 from conftest import CALITERRA, CALITERRA_SUBSET, load_pipeline  # noqa: E402
@@ -282,7 +283,21 @@ def test_html_report_is_self_contained_and_has_the_summary(out, report):
     for stage in ("extract", "match", "map", "georef"):
         assert f"<td>{stage}</td>" in page
     data = json.loads(page.split('id="viewer-data">', 1)[1].split("</script>", 1)[0])
-    assert len(data["points"]) == 3 * report["points3D"] and len(data["cameras"]) == 8
+    # every point over the survey, none of the few far, poorly triangulated ones
+    pts = np.array(data["points"]).reshape(-1, 3)
+    cams = np.array([c[:3] for c in data["cameras"]])
+    lo, hi = focus_box(cams)
+    assert len(data["cameras"]) == 8 and 0.9 * report["points3D"] <= len(pts) <= report["points3D"]
+    assert np.all((pts[:, :2] >= lo) & (pts[:, :2] <= hi))
+
+
+def test_focus_box_frames_the_cameras_not_the_outliers():
+    cams = np.array([[0.0, 0.0, 100.0], [200.0, 100.0, 100.0]])
+    lo, hi = focus_box(cams)
+    assert np.allclose(lo, [-50, -50]) and np.allclose(hi, [250, 150])   # a quarter of 200 m
+    pts = np.array([[10.0, 10.0, 0.0], [240.0, 140.0, 0.0], [-900.0, 20.0, 0.0]])
+    assert in_box(pts, (lo, hi)).tolist() == [True, True, False]
+    assert focus_box(np.empty((0, 3))) is None and in_box(pts, None).all()
 
 
 @needs_data

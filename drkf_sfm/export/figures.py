@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .survey import Survey, point_arrays
+from .survey import Survey, focus_box, in_box, point_arrays
 
 MAX_PLOT_POINTS = 20000
 
@@ -65,13 +65,15 @@ def top_view(survey: Survey) -> str:
     """Cameras against their GPS with the residual vectors, over the sparse points."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 7))
+    gps = _gps_enu(survey)
+    reg = [p for p in survey.photos if p.centre_enu is not None]
+    box = focus_box(np.array([*(p.centre_enu for p in reg), *gps.values()]).reshape(-1, 3))
     if survey.rec is not None and survey.rec.num_points3D():
         xyz = point_arrays(survey.rec)["xyz"]
+        xyz = xyz[in_box(xyz, box)]
         if len(xyz) > MAX_PLOT_POINTS:
             xyz = xyz[np.random.default_rng(0).choice(len(xyz), MAX_PLOT_POINTS, replace=False)]
         ax.scatter(xyz[:, 0], xyz[:, 1], s=0.4, c="0.7", rasterized=True, label="sparse points")
-    gps = _gps_enu(survey)
-    reg = [p for p in survey.photos if p.centre_enu is not None]
     if reg and gps:
         pairs = [(p.centre_enu, gps[p.name]) for p in reg if p.name in gps]
         if pairs:

@@ -232,6 +232,28 @@ def point_arrays(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
     return out
 
 
+def focus_box(anchors: np.ndarray, pad_ratio: float = 0.25, min_pad: float = 25.0
+              ) -> tuple[np.ndarray, np.ndarray] | None:
+    """(lo, hi) in x and y of the cameras and GPS positions ``anchors`` (K, >=2), padded by
+    ``pad_ratio`` of their extent (at least ``min_pad``): what a top view should frame.
+    A few far, poorly triangulated points would otherwise shrink the survey to a dot."""
+    anchors = np.asarray(anchors, np.float64)
+    if anchors.size == 0:
+        return None
+    anchors = anchors.reshape(len(anchors), -1)
+    lo, hi = anchors[:, :2].min(0), anchors[:, :2].max(0)
+    pad = max(pad_ratio * float((hi - lo).max()), min_pad)
+    return lo - pad, hi + pad
+
+
+def in_box(xyz: np.ndarray, box: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    """Mask of the points whose x, y fall in ``box`` (all of them without a box)."""
+    if box is None or not len(xyz):
+        return np.ones(len(xyz), bool)
+    lo, hi = box
+    return np.all((xyz[:, :2] >= lo) & (xyz[:, :2] <= hi), axis=1)
+
+
 def diagnosis(survey: Survey) -> str:
     """One line a pilot can act on: how many photos registered, and why the others did not,
     grouped by the stage where they dropped out."""

@@ -77,15 +77,19 @@ def plot_overview(rec: pycolmap.Reconstruction | None, geo: GeoResult | None,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from ..export.survey import focus_box, in_box
+
     fig, ax = plt.subplots(figsize=(8, 8), dpi=100)
-    if rec is not None and rec.num_points3D():
-        xyz = np.array([p.xyz for p in rec.points3D.values()])
-        if len(xyz) > max_points:
-            xyz = xyz[np.random.default_rng(0).choice(len(xyz), max_points, replace=False)]
-        ax.scatter(xyz[:, 0], xyz[:, 1], s=0.5, c="0.6", label="sparse points", rasterized=True)
     centres = {} if rec is None else {
         im.name: im.projection_center() for im in rec.images.values() if im.has_pose}
     gps = geo.gps_enu if (geo is not None and geo.registered) else {}
+    box = focus_box(np.array([*centres.values(), *gps.values()]).reshape(-1, 3))
+    if rec is not None and rec.num_points3D():
+        xyz = np.array([p.xyz for p in rec.points3D.values()])
+        xyz = xyz[in_box(xyz, box)]
+        if len(xyz) > max_points:
+            xyz = xyz[np.random.default_rng(0).choice(len(xyz), max_points, replace=False)]
+        ax.scatter(xyz[:, 0], xyz[:, 1], s=0.5, c="0.6", label="sparse points", rasterized=True)
     for name, c in centres.items():
         if name in gps:
             g = gps[name]
@@ -113,7 +117,8 @@ def plot_overview(rec: pycolmap.Reconstruction | None, geo: GeoResult | None,
         ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path)
+    with atomic.atomic_path(path, ".png") as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
     return path
 
@@ -123,5 +128,6 @@ def write_figures(rec: pycolmap.Reconstruction | None, geo: GeoResult | None,
     """overview.png and (with a model) points.ply into ``output_dir``."""
     output_dir = Path(output_dir)
     if rec is not None:
-        rec.export_PLY(str(output_dir / "points.ply"))
+        with atomic.atomic_path(output_dir / "points.ply", ".ply") as tmp:
+            rec.export_PLY(str(tmp))
     plot_overview(rec, geo, output_dir / "overview.png")
