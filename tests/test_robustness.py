@@ -400,6 +400,7 @@ def test_sigkill_extract_and_match_then_resume_equals_an_uninterrupted_run(strip
 
 def test_ctrl_c_stops_cleanly_and_a_second_writer_is_refused(strip_dir, tmp_path, capsys):
     out = tmp_path / "f.h5"
+    cli.build_parser()  # import the extractors (torch) now, not while the slow run finishes
     proc = _start_slow(["extract", strip_dir, "-o", out, *SIFT])
     try:
         _wait_items(proc, 2)

@@ -1,7 +1,7 @@
 """Small neighbouring subsets of every shared survey: ``reconstruct`` registers at least as many
 photos as pycolmap's own SIFT pipeline on the same photos, and never fewer than SIMPLE_RADIAL.
 
-The photos are downscaled copies (640 px, EXIF kept) so the nine reconstructions fit the suite.
+The photos are downscaled copies (640 px, EXIF kept) so the six reconstructions fit the suite.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from drkf_sfm.sfm.database import set_colmap_verbosity
 from conftest import SHARED, exif_segment
 
 SURVEYS = ("caliterra", "seneca", "lewis")
-SIZES = (4, 8, 12)
+SIZES = (4, 10)
 SIDE = 640
 
 

@@ -88,6 +88,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="ignore the database's pose priors in bundle adjustment")
     p.add_argument("--mapper", choices=MAPPERS, default="incremental",
                    help="pycolmap mapper (default %(default)s)")
+    p.add_argument("--mapper-option", action="append", default=[], metavar="NAME=VALUE",
+                   help="a field of the mapper's pycolmap options, as for reconstruct")
+    p.add_argument("--camera-model", choices=("auto", "keep"), default="auto",
+                   help="auto (default): refine the mapped model under OPENCV where that is "
+                        "safe, as reconstruct does; keep: the database's cameras as they are")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
     _add_vertical(p)
     p.set_defaults(func=_map)
@@ -164,7 +169,10 @@ def _map(args: argparse.Namespace) -> int:
                                            use_priors=not args.no_priors,
                                            verbose=args.verbose,
                                            vertical=args.georef_vertical,
-                                           mapper=args.mapper)
+                                           mapper=args.mapper,
+                                           mapper_options=_parse_options(args.mapper_option),
+                                           camera_model=None if args.camera_model == "keep"
+                                           else args.camera_model)
     if rec is None:
         print("drkf-sfm map: no model could be built")
         return 1

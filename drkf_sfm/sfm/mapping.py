@@ -27,6 +27,12 @@ logger = logging.getLogger(__name__)
 
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin")
 MAPPERS = ("incremental", "global", "hierarchical")
+# Global bundle adjustment on a subset of the points that still covers every image (COLMAP's
+# ba_global_ignore_redundant_points3D): on caliterra with GPS priors mapping took 428 s instead
+# of 839 s, same 75 photos, 37,055 points instead of 37,086, camera centres within 8 cm; after
+# --camera-model auto's final full adjustment the error is the same (0.752 px). Mapper options
+# given by the user (e.g. mapper.ba_global_ignore_redundant_points3D=false) override it.
+DEFAULT_INCREMENTAL = {"mapper.ba_global_ignore_redundant_points3D": True}
 
 
 def is_complete(model_dir: str | Path) -> bool:
@@ -102,7 +108,7 @@ def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: b
         num_threads=num_threads, random_seed=random_seed,
         use_prior_position=use_priors,
         use_robust_loss_on_prior_position=use_priors)
-    set_options(pipeline, options)
+    set_options(pipeline, {**DEFAULT_INCREMENTAL, **options})
     with _Progress(num_images) as progress, logging_redirect_tqdm():
         return pycolmap.incremental_mapping(
             str(database_path), str(image_dir), str(work), options=pipeline,
@@ -131,6 +137,7 @@ def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: 
     inc = pipeline.incremental_options
     inc.random_seed, inc.num_threads = random_seed, num_threads
     inc.use_prior_position = inc.use_robust_loss_on_prior_position = use_priors
+    set_options(inc, DEFAULT_INCREMENTAL)
     set_options(pipeline, options, "pycolmap.HierarchicalPipelineOptions")
     return _one_run("hierarchical", pycolmap.hierarchical_mapping, database_path, image_dir, work,
                     pipeline)
