@@ -32,7 +32,13 @@ def bind_system_zlib() -> bool:
                       "and OpenCV may call pycolmap's bundled zlib and corrupt the heap "
                       "(see drkf_sfm/_zlib.py)", RuntimeWarning, stacklevel=3)
     zlib.decompress(zlib.compress(b"drkf" * 64))  # CPython's zlib module loads libz.so.1
-    name = ctypes.util.find_library("z") or "libz.so.1"
+    # the soname first: it is the library just loaded (find_library runs ldconfig, a process)
+    return _load_now("libz.so.1") or _load_now(ctypes.util.find_library("z"))
+
+
+def _load_now(name: str | None) -> bool:
+    if not name:
+        return False
     try:
         ctypes.CDLL(name, mode=os.RTLD_NOW | os.RTLD_LOCAL)
     except OSError:

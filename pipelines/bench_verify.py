@@ -1,9 +1,9 @@
 """Geometric verification: time per pair and inliers kept, per RANSAC setting and match filter.
 
-    python pipelines/bench_verify.py OUT [--pairs 120] [--threads 1]
+    python pipelines/bench_verify.py OUT [--pairs 120] [--variants NAME ...]
 
 ``OUT`` is a ``reconstruct`` output folder (``database.db``, ``features.h5``, ``matches.h5``).
-A fixed sample of its pairs is verified with pycolmap's ``estimate_two_view_geometry`` (the
+A fixed sample of the pairs its database holds matches for is verified with pycolmap's ``estimate_two_view_geometry`` (the
 call ``sfm.database.verify`` makes) under each variant below; the figures are seconds per pair
 on one thread, pairs verified, and inliers as a fraction of the current default's (summed over
 the sample). Filters drop matches before RANSAC by descriptor distance (mutual NN scores are
@@ -37,24 +37,21 @@ VARIANTS = {
 
 
 def load(out: Path, n: int, seed: int = 0):
+    """A seeded sample of ``n`` of the database's matched pairs (the pairs ``verify`` checks):
+    cameras, keypoints as imported, and the matches with their scores from matches.h5."""
     with pycolmap.Database.open(str(out / "database.db")) as db:
-        images = {im.name: im for im in db.read_all_images()}
+        images = {im.image_id: im for im in db.read_all_images()}
         cameras = {c.camera_id: c for c in db.read_all_cameras()}
-        points = {name: np.asarray(db.read_keypoints(im.image_id)[:, :2], np.float64)
-                  for name, im in images.items()}
-    pairs = [tuple(line.split()) for line in (out / "pairs.txt").read_text().splitlines() if line.strip()]
-    seen, uniq = set(), []
-    for a, b in pairs:
-        if frozenset((a, b)) not in seen and a in images and b in images:
-            seen.add(frozenset((a, b)))
-            uniq.append((a, b))
-    rng = np.random.default_rng(seed)
-    sample = [uniq[i] for i in sorted(rng.choice(len(uniq), min(n, len(uniq)), replace=False))]
+        pair_ids, _ = db.read_all_matches()
+        pick = np.random.default_rng(seed).choice(len(pair_ids), min(n, len(pair_ids)), replace=False)
+        pairs = [pycolmap.pair_id_to_image_pair(pair_ids[i]) for i in sorted(pick)]
+        points = {i: np.asarray(db.read_keypoints(i)[:, :2], np.float64)
+                  for i in {i for pair in pairs for i in pair}}
     jobs = []
-    for a, b in sample:
-        m, s = h5io.read_matches(out / "matches.h5", a, b)
-        jobs.append((cameras[images[a].camera_id], points[a], cameras[images[b].camera_id],
-                     points[b], m.astype(np.uint32), s))
+    for i1, i2 in pairs:
+        m, s = h5io.read_matches(out / "matches.h5", images[i1].name, images[i2].name)
+        jobs.append((cameras[images[i1].camera_id], points[i1], cameras[images[i2].camera_id],
+                     points[i2], m.astype(np.uint32), s))
     return jobs
 
 
@@ -79,8 +76,8 @@ def main() -> None:
     p.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
     args = p.parse_args()
     jobs = load(args.output, args.pairs)
-    ratios = [len(j[4]) for j in jobs]
-    print(f"{len(jobs)} pairs, median {np.median(ratios):.0f} matches; default RANSAC {dict(VERIFY_OPTIONS)}")
+    counts = [len(j[4]) for j in jobs]
+    print(f"{len(jobs)} pairs, median {np.median(counts):.0f} matches; default RANSAC {dict(VERIFY_OPTIONS)}")
     base = None
     print("| variant | s per pair | pairs verified | inliers vs default | pairs losing > 10 % |")
     print("|---|---|---|---|---|")
