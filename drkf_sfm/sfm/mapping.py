@@ -28,10 +28,9 @@ logger = logging.getLogger(__name__)
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin")
 MAPPERS = ("incremental", "global", "hierarchical")
 # Global bundle adjustment on a subset of the points that still covers every image (COLMAP's
-# ba_global_ignore_redundant_points3D): on caliterra with GPS priors mapping took 428 s instead
-# of 839 s, same 75 photos, 37,055 points instead of 37,086, camera centres within 8 cm; after
-# --camera-model auto's final full adjustment the error is the same (0.752 px). Mapper options
-# given by the user (e.g. mapper.ba_global_ignore_redundant_points3D=false) override it.
+# ba_global_ignore_redundant_points3D): about half the mapping time with priors, the same photos
+# and, after --camera-model auto's final full adjustment, the same error (docs/results.md,
+# "DRKF v2"). Mapper options given by the user override it.
 DEFAULT_INCREMENTAL = {"mapper.ba_global_ignore_redundant_points3D": True}
 
 
