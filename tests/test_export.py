@@ -18,7 +18,7 @@ import pytest
 from drkf_sfm import cli, export
 from drkf_sfm.errors import UserError
 from drkf_sfm.export import crs as crs_mod
-from drkf_sfm.export import geojson, html_report, kml, las, survey
+from drkf_sfm.export import figures, geojson, html_report, kml, las, survey
 from drkf_sfm.export.survey import focus_box, in_box
 from drkf_sfm.sfm import exif, georef
 
@@ -286,7 +286,9 @@ def test_html_report_is_self_contained_and_has_the_summary(out, report):
     # every point over the survey, none of the few far, poorly triangulated ones
     pts = np.array(data["points"]).reshape(-1, 3)
     cams = np.array([c[:3] for c in data["cameras"]])
-    lo, hi = focus_box(cams)
+    gps = np.array([g[:3] for g in data["gps"]])
+    assert len(gps) == 8
+    lo, hi = focus_box(np.concatenate([cams, gps]))
     assert len(data["cameras"]) == 8 and 0.9 * report["points3D"] <= len(pts) <= report["points3D"]
     assert np.all((pts[:, :2] >= lo) & (pts[:, :2] <= hi))
 
@@ -344,6 +346,7 @@ def test_las_without_compressor_and_laz_with_it(out, tmp_path):
 @needs_data
 def test_model_without_georegistration_exports_no_cloud(out, tmp_path):
     copy = _copy_outputs(out, tmp_path / "o")
+    assert "local ENU at" in figures._top_view_title(survey.load(copy))
     rep = json.loads((copy / "report.json").read_text())
     rep["georegistration"] = {"registered": False, "reason": "no image has GPS",
                               "num_images_with_gps": 0}
@@ -351,7 +354,10 @@ def test_model_without_georegistration_exports_no_cloud(out, tmp_path):
     (copy / "report.json").write_text(json.dumps(rep))
     (copy / "export.json").unlink()
     written = export.write_all(copy, strict=True)
-    assert [p.name for p in written] == ["cameras.geojson", "cameras.kml", "report.html"]
+    assert [p.name for p in written] == ["cameras.geojson", "cameras.kml", "overview.png",
+                                         "report.html"]
+    assert (copy / "overview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "not geo-registered" in figures._top_view_title(survey.load(copy))
     assert not (copy / "points.las").exists() and not (copy / "points.laz").exists()
     fc = json.loads((copy / "cameras.geojson").read_text())
     assert len(fc["features"]) == 8 and all(f["geometry"] is None for f in fc["features"])

@@ -1,8 +1,8 @@
 """Survey outputs for the tools surveyors use, made from a ``reconstruct`` output folder.
 
 ``write_all(OUT)`` reads the model, report.json, database and the photos' EXIF and writes
-``points.laz`` / ``points.las`` (georeferenced, map CRS), ``cameras.geojson``, ``cameras.kml``
-and ``report.html`` beside them, then logs every output file of the folder. Called at the end
+``points.laz`` / ``points.las`` (georeferenced, map CRS), ``cameras.geojson``, ``cameras.kml``,
+``overview.png`` and ``report.html`` beside them, then logs every output file of the folder. Called at the end
 of ``reconstruct`` / ``map`` and by ``drkf-sfm export``. See docs/outputs.md.
 """
 
@@ -84,7 +84,7 @@ def write_all(output_dir: str | Path, image_dir: str | Path | None = None,
     survey's UTM zone. With ``strict`` False (inside ``reconstruct``) a failing export is
     logged and skipped, so a finished reconstruction is never lost to it; ``strict`` raises.
     """
-    from . import geojson, html_report, kml, las, survey as survey_mod
+    from . import figures, geojson, html_report, kml, las, survey as survey_mod
 
     output_dir = Path(output_dir)
     prev = _previous(output_dir)
@@ -121,6 +121,7 @@ def write_all(output_dir: str | Path, image_dir: str | Path | None = None,
     attempt("point cloud (LAS)", lambda: las.write(survey))
     attempt("cameras (GeoJSON)", lambda: geojson.write(survey))
     attempt("cameras (KML)", lambda: kml.write(survey))
+    attempt("top view (PNG)", lambda: figures.write_overview(survey))
     state = {"image_dir": str(Path(image_dir).resolve()) if image_dir else None,
              "crs_requested": requested,
              "crs": survey.frame.crs_name if survey.frame is not None else None,
@@ -131,3 +132,9 @@ def write_all(output_dir: str | Path, image_dir: str | Path | None = None,
             lambda: html_report.write(survey, sorted(set(files), key=files.index)))
     log_outputs(output_dir)
     return written
+
+
+def write_overview(output_dir: str | Path, image_dir: str | Path | None = None) -> Path:
+    """Only ``overview.png`` (the top view) of a folder with a model and report.json."""
+    from . import figures, survey as survey_mod
+    return figures.write_overview(survey_mod.load(output_dir, image_dir))

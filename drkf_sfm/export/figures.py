@@ -1,4 +1,5 @@
-"""The report's figures (matplotlib, PNG) as base64 strings to inline in report.html.
+"""The report's figures (matplotlib, PNG) as base64 strings to inline in report.html, and the
+top view as ``overview.png``.
 
 PNG rather than SVG: the top view and pair graph have thousands of marks (an SVG of them is
 megabytes), and a PNG ``data:`` URI holds no external reference at all.
@@ -8,11 +9,13 @@ from __future__ import annotations
 
 import base64
 import io
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .survey import Survey, focus_box, in_box, point_arrays
+from .. import atomic
+from .survey import Survey, in_box, point_arrays, survey_box
 
 MAX_PLOT_POINTS = 20000
 
@@ -24,27 +27,24 @@ def _plt():
     return plt
 
 
-def _png(fig: Any) -> str:
+def _png_bytes(fig: Any) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     _plt().close(fig)
-    return base64.b64encode(buf.getvalue()).decode("ascii")
+    return buf.getvalue()
+
+
+def _png(fig: Any) -> str:
+    return base64.b64encode(_png_bytes(fig)).decode("ascii")
 
 
 def _gps_enu(survey: Survey) -> dict[str, np.ndarray]:
-    if survey.frame is None:
-        return {}
-    named = [p for p in survey.photos if p.gps is not None]
-    if not named:
-        return {}
-    enu = survey.frame.lla_to_enu(np.array([p.gps for p in named]))
-    return {p.name: e for p, e in zip(named, enu)}
+    return {p.name: p.gps_enu for p in survey.photos if p.gps_enu is not None}
 
 
 def _xy(survey: Survey) -> dict[str, np.ndarray]:
     """A 2D position per photo for maps: camera centre, else GPS (ENU), when known."""
-    gps = _gps_enu(survey)
-    out = {n: g[:2] for n, g in gps.items()}
+    out = {n: g[:2] for n, g in _gps_enu(survey).items()}
     for p in survey.photos:
         if p.centre_enu is not None:
             out[p.name] = p.centre_enu[:2]
@@ -61,13 +61,23 @@ def _labels(ax: Any, survey: Survey) -> None:
     ax.set_aspect("equal", adjustable="datalim")
 
 
-def top_view(survey: Survey) -> str:
-    """Cameras against their GPS with the residual vectors, over the sparse points."""
+def _top_view_title(survey: Survey) -> str:
+    geo = survey.report.get("georegistration", {})
+    origin = geo.get("origin") if survey.frame is not None else None
+    if not origin:
+        return "top view: cameras and sparse points (not geo-registered: arbitrary frame)"
+    median = survey.report.get("gps_residuals", {}).get("horizontal_m", {}).get("median")
+    res = f"; median GPS residual {median:.1f} m" if median is not None else ""
+    return (f"top view: cameras, EXIF GPS and residuals{res}\nlocal ENU at "
+            f"{origin['lat']:.6f}, {origin['lon']:.6f}, {origin['alt']:.1f} m (WGS84)")
+
+
+def _top_view_figure(survey: Survey) -> Any:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 7))
     gps = _gps_enu(survey)
     reg = [p for p in survey.photos if p.centre_enu is not None]
-    box = focus_box(np.array([*(p.centre_enu for p in reg), *gps.values()]).reshape(-1, 3))
+    box = survey_box(survey)
     if survey.rec is not None and survey.rec.num_points3D():
         xyz = point_arrays(survey.rec)["xyz"]
         xyz = xyz[in_box(xyz, box)]
@@ -99,9 +109,23 @@ def top_view(survey: Survey) -> str:
     _labels(ax, survey)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="best", fontsize=8)
-    ax.set_title("top view: cameras, EXIF GPS and residuals", fontsize=10)
+    ax.set_title(_top_view_title(survey), fontsize=9)
     fig.tight_layout()
-    return _png(fig)
+    return fig
+
+
+def top_view(survey: Survey) -> str:
+    """Cameras against their GPS with the residual vectors, over the sparse points."""
+    return _png(_top_view_figure(survey))
+
+
+def write_overview(survey: Survey) -> Path:
+    """The top view as ``overview.png`` in the survey's output folder (atomic)."""
+    path = survey.output_dir / "overview.png"
+    data = _png_bytes(_top_view_figure(survey))
+    with atomic.atomic_path(path, ".png") as tmp:
+        Path(tmp).write_bytes(data)
+    return path
 
 
 def histograms(survey: Survey) -> str | None:

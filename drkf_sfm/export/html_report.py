@@ -19,7 +19,7 @@ import numpy as np
 
 from .. import __version__, atomic
 from . import figures
-from .survey import Survey, focus_box, in_box, point_arrays
+from .survey import Survey, in_box, point_arrays, survey_box
 
 NAME = "report.html"
 MAX_VIEWER_POINTS = 40000
@@ -126,26 +126,19 @@ def viewer_data(survey: Survey) -> dict[str, Any]:
     pts["units"] = "m" if survey.frame is not None else "model units"
     if survey.rec is not None and survey.rec.num_points3D():
         a = point_arrays(survey.rec)
-        anchors = [p.centre_enu for p in survey.photos if p.centre_enu is not None]
-        idx = np.flatnonzero(in_box(a["xyz"], focus_box(np.array(anchors).reshape(-1, 3))))
+        idx = np.flatnonzero(in_box(a["xyz"], survey_box(survey)))
         if len(idx) > MAX_VIEWER_POINTS:
             idx = np.sort(np.random.default_rng(0).choice(idx, MAX_VIEWER_POINTS, replace=False))
         pts["points"] = np.round(a["xyz"][idx], 2).ravel().tolist()
         rgb = a["rgb"][idx].astype(np.int64)
         pts["colors"] = ((rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]).tolist()
-    gps_enu = {}
-    if survey.frame is not None:
-        with_gps = [p for p in survey.photos if p.gps is not None]
-        if with_gps:
-            enu = survey.frame.lla_to_enu(np.array([p.gps for p in with_gps]))
-            gps_enu = {p.name: e for p, e in zip(with_gps, enu)}
-            pts["gps"] = [[*np.round(e, 2).tolist(), int(p.registered)]
-                          for p, e in zip(with_gps, enu)]
+    pts["gps"] = [[*np.round(p.gps_enu, 2).tolist(), int(p.registered)]
+                  for p in survey.photos if p.gps_enu is not None]
     for p in survey.photos:
         if p.centre_enu is None:
             continue
         view = survey.rec.find_image_with_name(p.name).viewing_direction()
-        g = np.round(gps_enu[p.name], 2).tolist() if p.name in gps_enu else [None] * 3
+        g = np.round(p.gps_enu, 2).tolist() if p.gps_enu is not None else [None] * 3
         pts["cameras"].append([*np.round(p.centre_enu, 2).tolist(), int(p.suspect), 1, *g,
                                *np.round(view, 3).tolist()])
     return pts

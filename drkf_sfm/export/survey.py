@@ -39,6 +39,7 @@ class Photo:
     gps_alt_known: bool = True           # False: EXIF had no altitude, gps[2] is filled
     centre_enu: np.ndarray | None = None  # camera centre in the model's ENU frame (m)
     centre_lla: LLA | None = None        # ... in WGS84 (lat, lon, ellipsoidal height)
+    gps_enu: np.ndarray | None = None    # ``gps`` in the model's ENU frame (geo-registered only)
     residual_h: float | None = None      # horizontal / vertical distance to GPS (m)
     residual_v: float | None = None
     suspect: bool = False                # far from its GPS after registration
@@ -201,6 +202,10 @@ def load(output_dir: str | Path, image_dir: str | Path | None = None,
     filled = georef.fill_altitudes({p.name: p.gps for p in survey.photos})
     for p in survey.photos:
         p.gps = filled[p.name]
+    with_gps = [p for p in survey.photos if p.gps is not None]
+    if frame is not None and with_gps:
+        for p, e in zip(with_gps, frame.lla_to_enu(np.array([p.gps for p in with_gps]))):
+            p.gps_enu = e
     by_name = {p.name: p for p in survey.photos}
     for a, b, n in pairs:
         for name in (a, b):
@@ -244,6 +249,12 @@ def focus_box(anchors: np.ndarray, pad_ratio: float = 0.25, min_pad: float = 25.
     lo, hi = anchors[:, :2].min(0), anchors[:, :2].max(0)
     pad = max(pad_ratio * float((hi - lo).max()), min_pad)
     return lo - pad, hi + pad
+
+
+def survey_box(survey: Survey) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`focus_box` of the survey's camera centres and GPS positions (ENU)."""
+    anchors = [a for p in survey.photos for a in (p.centre_enu, p.gps_enu) if a is not None]
+    return focus_box(np.array(anchors).reshape(-1, 3))
 
 
 def in_box(xyz: np.ndarray, box: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:

@@ -205,14 +205,14 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         logger.warning("No image has GPS: the model is in an arbitrary frame and scale.")
 
     with timer.timed("report"):
-        report.write_figures(rec, geo, output_dir)
+        report.write_ply(rec, output_dir)
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
     for key in ("camera_model", "rescue"):
         if key in timer.data:
             rep[key] = timer.data[key]
     report.write_json(output_dir / "report.json", rep)
     logger.info("[report] %s", output_dir / "report.json")
-    export.write_all(output_dir, image_dir=image_dir)  # LAS, GeoJSON, KML, HTML; lists outputs
+    export.write_all(output_dir, image_dir=image_dir)  # LAS, GeoJSON, KML, PNG, HTML; lists
     return rec
 
 

@@ -1,4 +1,4 @@
-"""What a run produced: ``report.json``, ``overview.png`` (top view) and ``points.ply``."""
+"""What a run produced: ``report.json`` and ``points.ply``."""
 
 from __future__ import annotations
 
@@ -70,64 +70,12 @@ def write_json(path: str | Path, data: Mapping[str, Any]) -> Path:
     return atomic.write_json(path, data, indent=2, default=_plain)
 
 
-def plot_overview(rec: pycolmap.Reconstruction | None, geo: GeoResult | None,
-                  path: str | Path, max_points: int = 20000) -> Path:
-    """Top view: sparse points, camera centres, GPS positions and the residual between them."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..export.survey import focus_box, in_box
-
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=100)
-    centres = {} if rec is None else {
-        im.name: im.projection_center() for im in rec.images.values() if im.has_pose}
-    gps = geo.gps_enu if (geo is not None and geo.registered) else {}
-    box = focus_box(np.array([*centres.values(), *gps.values()]).reshape(-1, 3))
-    if rec is not None and rec.num_points3D():
-        xyz = np.array([p.xyz for p in rec.points3D.values()])
-        xyz = xyz[in_box(xyz, box)]
-        if len(xyz) > max_points:
-            xyz = xyz[np.random.default_rng(0).choice(len(xyz), max_points, replace=False)]
-        ax.scatter(xyz[:, 0], xyz[:, 1], s=0.5, c="0.6", label="sparse points", rasterized=True)
-    for name, c in centres.items():
-        if name in gps:
-            g = gps[name]
-            ax.plot([c[0], g[0]], [c[1], g[1]], "r-", lw=1)
-    if gps:
-        g = np.array(list(gps.values()))
-        ax.scatter(g[:, 0], g[:, 1], marker="x", c="tab:red", s=30, label="GPS (EXIF)")
-    if centres:
-        c = np.array(list(centres.values()))
-        ax.scatter(c[:, 0], c[:, 1], marker="o", c="tab:blue", s=20, label="camera centres")
-    if geo is not None and geo.registered and geo.origin:
-        lat, lon, alt = geo.origin
-        ax.set_xlabel("east (m)")
-        ax.set_ylabel("north (m)")
-        stats = geo.stats()
-        h = stats.get("horizontal_m", {}).get("median", float("nan"))
-        ax.set_title(f"local ENU at {lat:.6f}, {lon:.6f}, {alt:.1f} m (WGS84); "
-                     f"median GPS residual {h:.1f} m", fontsize=9)
-    else:
-        ax.set_xlabel("x (model units)")
-        ax.set_ylabel("y (model units)")
-        ax.set_title("not geo-registered: arbitrary frame", fontsize=9)
-    ax.set_aspect("equal", adjustable="datalim")
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic.atomic_path(path, ".png") as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+def write_ply(rec: pycolmap.Reconstruction | None, output_dir: str | Path) -> Path | None:
+    """``points.ply`` (the model's points in its frame) into ``output_dir``; None without a
+    model. The top view, ``overview.png``, is an export (``export.figures``)."""
+    if rec is None:
+        return None
+    path = Path(output_dir) / "points.ply"
+    with atomic.atomic_path(path, ".ply") as tmp:
+        rec.export_PLY(str(tmp))
     return path
-
-
-def write_figures(rec: pycolmap.Reconstruction | None, geo: GeoResult | None,
-                  output_dir: str | Path) -> None:
-    """overview.png and (with a model) points.ply into ``output_dir``."""
-    output_dir = Path(output_dir)
-    if rec is not None:
-        with atomic.atomic_path(output_dir / "points.ply", ".ply") as tmp:
-            rec.export_PLY(str(tmp))
-    plot_overview(rec, geo, output_dir / "overview.png")

@@ -18,6 +18,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import pycolmap
 
+from ... import export
 from ...sfm import exif, georef, mapping, reconstruct, report
 from ...sfm.database import set_colmap_verbosity
 from ...sfm.stages import Stages, digest
@@ -180,11 +181,12 @@ def run_peer(image_dir: Path, folder: Path, extract_dir: Path, names: Sequence[s
             "our georef: robust Sim3 to EXIF GPS, local ENU")
         if geo.registered:
             mapping.write_model(rec, model_dir)
-        state.run("report", lambda: report.write_figures(rec, geo, folder),
-                  "overview.png, points.ply")
         rep = report.build_report(rec, len(names), geo, state.data["timings_s"],
                                   {"pipeline": f"pycolmap SIFT, {matching} matching"})
         report.write_json(folder / "report.json", rep)
+        state.run("report", lambda: (report.write_ply(rec, folder),
+                                     export.write_overview(folder, image_dir)),
+                  "points.ply, overview.png")
         state.data["complete"] = True
     except Exception as e:  # noqa: BLE001 - a benchmark records a failure and goes on
         state.data["error"] = f"{type(e).__name__}: {e}"
