@@ -1,6 +1,7 @@
 """Geometric verification: time per pair and inliers kept, per RANSAC setting and match filter.
 
     python pipelines/bench_verify.py OUT [--pairs 120] [--variants NAME ...]
+    python pipelines/bench_verify.py OUT --final DIR --trials 2000   # then: drkf-sfm map ... --database DIR/database.db -o DIR
 
 ``OUT`` is a ``reconstruct`` output folder (``database.db``, ``features.h5``, ``matches.h5``).
 A fixed sample of the pairs its database holds matches for is verified with pycolmap's ``estimate_two_view_geometry`` (the
@@ -8,12 +9,16 @@ call ``sfm.database.verify`` makes) under each variant below; the figures are se
 on one thread, pairs verified, and inliers as a fraction of the current default's (summed over
 the sample). Filters drop matches before RANSAC by descriptor distance (mutual NN scores are
 ``1 - d^2 / 4``). This measures cost and a proxy of quality; a change of the default is judged
-by the final model (``pipelines/bench_sfm.py``).
+by the final model: ``--final DIR`` copies OUT's database to DIR, verifies all its pairs again
+with ``--trials`` (the way ``reconstruct`` does, on all cores, timed) and leaves the mapping to
+``drkf-sfm map`` on that database, so the two models can be compared.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import time
 from pathlib import Path
 
@@ -22,7 +27,7 @@ import numpy as np
 import pycolmap
 
 from drkf_sfm.features import h5io
-from drkf_sfm.sfm.database import VERIFY_OPTIONS, two_view_options
+from drkf_sfm.sfm.database import VERIFY_OPTIONS, two_view_options, verify
 
 VARIANTS = {
     "default": ({}, None),
@@ -69,12 +74,34 @@ def run(jobs, ransac: dict, max_distance: float | None) -> tuple[float, int, np.
     return (time.perf_counter() - t) / len(jobs), int((inliers > 0).sum()), inliers
 
 
+def reverify(out: Path, target: Path, trials: int) -> dict:
+    """OUT's database with every pair verified again at ``trials`` RANSAC trials, in ``target``."""
+    target.mkdir(parents=True, exist_ok=True)
+    db = target / "database.db"
+    shutil.copyfile(out / "database.db", db)
+    with pycolmap.Database.open(str(db)) as d:
+        d.clear_two_view_geometries()
+    t = time.perf_counter()
+    pairs, inliers = verify(db, max_num_trials=trials)
+    record = {"source": str(out), "max_num_trials": trials, "verified_pairs": pairs,
+              "inlier_matches": inliers, "verify_s": round(time.perf_counter() - t, 1)}
+    (target / "verify.json").write_text(json.dumps(record, indent=1))
+    return record
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("output", type=Path, help="a reconstruct output folder")
     p.add_argument("--pairs", type=int, default=120)
     p.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--final", type=Path, metavar="DIR",
+                   help="write a re-verified copy of the database to DIR instead")
+    p.add_argument("--trials", type=int, default=VERIFY_OPTIONS["max_num_trials"],
+                   help="RANSAC trial cap of --final")
     args = p.parse_args()
+    if args.final is not None:
+        print(reverify(args.output, args.final, args.trials))
+        return
     jobs = load(args.output, args.pairs)
     counts = [len(j[4]) for j in jobs]
     print(f"{len(jobs)} pairs, median {np.median(counts):.0f} matches; default RANSAC {dict(VERIFY_OPTIONS)}")

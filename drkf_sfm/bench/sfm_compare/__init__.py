@@ -1,7 +1,7 @@
 """The SfM benchmark: our pipeline and pycolmap's own SIFT pipeline side by side on the same
 photos (``compare.run``, ``pipelines/bench_sfm.py``), each geo-registered to the same EXIF GPS in
 the same local ENU frame by our ``georef``: ``ours.py`` runs ``drkf_sfm.sfm.reconstruct``,
-``peer.py`` pycolmap's extraction, matching and mapping with a per-stage resume, ``residuals.py``
+``subsets.py`` both on small neighbouring subsets, ``peer.py`` pycolmap's extraction, matching and mapping with a per-stage resume, ``residuals.py``
 the GPS-residual analysis by strip direction, and ``bench.tables.sfm_summary_markdown`` the
 table; the camera-model study behind ``reconstruct``'s default lens model is
 ``camera_models.py`` (``pipelines/camera_model_ba.py``).

@@ -1,0 +1,138 @@
+"""Small neighbouring subsets of a survey: ours against pycolmap's own SIFT pipeline.
+
+A pilot's smallest jobs (a few photos of one spot) are where a camera model or a focal prior
+goes wrong first. For each survey and size ``n``, the ``n`` photos nearest (by GPS) to the
+survey's middle photo are reconstructed by ``reconstruct`` (defaults) and by pycolmap's SIFT
+pipeline (exhaustive matching, incremental mapping, its defaults); the table compares photos
+registered (in the model kept: ours after its second pass, SIFT's largest), the models the
+mapper made, points and reprojection error (``pipelines/bench_subsets.py``; the CI test
+``tests/test_subsets.py`` runs the same on 640 px copies).
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import pycolmap
+
+from ...features.images import list_images
+from ...sfm import exif, reconstruct
+from ...sfm.database import set_colmap_verbosity
+
+
+def neighbours(image_dir: Path, n: int) -> list[str]:
+    """The ``n`` photos nearest (by EXIF GPS) to the middle photo of the survey, sorted."""
+    names = [Path(m).relative_to(image_dir).as_posix() if Path(m).is_absolute() else m
+             for m in list_images(image_dir)]
+    gps = {m: exif.read_gps(image_dir / m) for m in names}
+    names = [m for m in names if gps[m] is not None]
+    if not names:
+        return []
+    xy = np.array([gps[m][:2] for m in names]) * [1.0, np.cos(np.radians(gps[names[0]][0]))]
+    seed = xy[len(names) // 2]
+    order = np.argsort(np.linalg.norm(xy - seed, axis=1), kind="stable")
+    return sorted(names[i] for i in order[:n])
+
+
+def _app1(jpeg: bytes) -> bytes:
+    """The APP1 Exif segment (marker included) of a JPEG, or b"" without one."""
+    i = 2
+    while i + 4 <= len(jpeg) and jpeg[i] == 0xFF:
+        (length,) = struct.unpack(">H", jpeg[i + 2:i + 4])
+        if jpeg[i + 1] == 0xE1 and jpeg[i + 4:i + 10] == b"Exif\0\0":
+            return jpeg[i:i + 2 + length]
+        if jpeg[i + 1] == 0xDA:  # start of scan: no more headers
+            break
+        i += 2 + length
+    return b""
+
+
+def copy_photos(src: Path, names: Sequence[str], dst: Path, side: int | None = None) -> Path:
+    """``names`` of ``src`` into ``dst``: linked as they are, or re-encoded with the long side
+    ``side`` px and their EXIF kept (the focal prior is rescaled from EXIF's pixel size)."""
+    dst.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        out = dst / n
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.exists():
+            continue
+        if side is None:
+            out.symlink_to((src / n).resolve())
+            continue
+        img = cv2.imread(str(src / n))
+        s = side / max(img.shape[:2])
+        ok, enc = cv2.imencode(".jpg", cv2.resize(img, None, fx=s, fy=s,
+                                                  interpolation=cv2.INTER_AREA),
+                               [cv2.IMWRITE_JPEG_QUALITY, 95])
+        enc = enc.tobytes()
+        out.write_bytes(enc[:2] + _app1((src / n).read_bytes()) + enc[2:])
+    return dst
+
+
+def _model_row(models: dict[int, pycolmap.Reconstruction]) -> dict[str, Any]:
+    recs = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
+    best = recs[0] if recs else None
+    return {"registered": best.num_reg_images() if best else 0,
+            "models": len(recs),
+            "points": best.num_points3D() if best else 0,
+            "error_px": round(best.compute_mean_reprojection_error(), 3) if best else None}
+
+
+def pycolmap_sift(images: Path, work: Path) -> dict[str, Any]:
+    """pycolmap's own pipeline (SIFT on CPU, exhaustive, incremental mapping): its largest
+    model's photos, points and error, and how many models it made."""
+    set_colmap_verbosity(False)
+    work.mkdir(parents=True, exist_ok=True)
+    db = work / "database.db"
+    db.unlink(missing_ok=True)
+    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.PER_FOLDER,
+                              device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    return _model_row(pycolmap.incremental_mapping(db, images, work / "sparse"))
+
+
+def ours(images: Path, output: Path, **settings: Any) -> dict[str, Any]:
+    """``reconstruct`` with ``settings``: its model's photos, points and error, the models
+    mapping made (``sparse/models``) and the camera model it kept."""
+    import json
+
+    rec = reconstruct.run(images, output, **settings)
+    report = json.loads((output / "report.json").read_text())
+    models = output / "sparse" / "models"
+    n_models = sum(1 for d in models.iterdir() if d.is_dir()) if models.is_dir() else int(
+        rec is not None)
+    return {"registered": rec.num_reg_images() if rec is not None else 0,
+            "models": n_models,
+            "points": rec.num_points3D() if rec is not None else 0,
+            "error_px": (round(rec.compute_mean_reprojection_error(), 3)
+                         if rec is not None else None),
+            "camera_model": report.get("camera_model", {}).get("kept")}
+
+
+def run_subset(image_dir: Path, n: int, work: Path, side: int | None = None,
+               **settings: Any) -> dict[str, Any]:
+    """One survey and size: ours and pycolmap SIFT on the same ``n`` neighbouring photos."""
+    names = neighbours(image_dir, n)
+    images = copy_photos(image_dir, names, work / "images", side)
+    return {"n": len(names), "photos": names,
+            "ours": ours(images, work / "ours", **settings),
+            "sift": pycolmap_sift(images, work / "colmap")}
+
+
+def markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The side-by-side table of ``run_subset`` rows (each with a ``survey`` key)."""
+    lines = ["| survey | photos | ours: registered / models mapped | pycolmap SIFT: registered / "
+             "models mapped | ours: points, error (px) | SIFT: points, error (px) | "
+             "camera model kept |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        o, s = r["ours"], r["sift"]
+        err = lambda d: f"{d['error_px']:.3f}" if d["error_px"] is not None else "-"  # noqa: E731
+        lines.append(f"| {r['survey']} | {r['n']} | {o['registered']} / {o['models']} | "
+                     f"{s['registered']} / {s['models']} | {o['points']:,}, {err(o)} | "
+                     f"{s['points']:,}, {err(s)} | {o.get('camera_model') or '-'} |")
+    return "\n".join(lines)
