@@ -19,7 +19,7 @@ from drkf_sfm import cli, export
 from drkf_sfm.errors import UserError
 from drkf_sfm.export import crs as crs_mod
 from drkf_sfm.export import figures, geojson, html_report, kml, las, survey
-from drkf_sfm.export.survey import focus_box, in_box
+from drkf_sfm.export.survey import focus_box, height_mask, in_box
 from drkf_sfm.sfm import exif, georef
 
 from conftest import CALITERRA, CALITERRA_SUBSET, load_pipeline  # noqa: E402
@@ -300,6 +300,16 @@ def test_focus_box_frames_the_cameras_not_the_outliers():
     pts = np.array([[10.0, 10.0, 0.0], [240.0, 140.0, 0.0], [-900.0, 20.0, 0.0]])
     assert in_box(pts, (lo, hi)).tolist() == [True, True, False]
     assert focus_box(np.empty((0, 3))) is None and in_box(pts, None).all()
+
+
+def test_height_mask_drops_points_far_below_the_ground():
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(0, 100, (500, 2)), rng.normal(0, 2, 500)]
+    far = np.array([[50.0, 50.0, -400.0], [50.0, 50.0, 900.0]])
+    cams = np.array([[50.0, 50.0, 80.0]])
+    keep = height_mask(np.concatenate([ground, far]), cams)
+    assert keep[:500].all() and not keep[500:].any()
+    assert height_mask(np.empty((0, 3)), cams).shape == (0,)
 
 
 @needs_data

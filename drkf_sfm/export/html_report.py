@@ -19,7 +19,7 @@ import numpy as np
 
 from .. import __version__, atomic
 from . import figures
-from .survey import Survey, in_box, point_arrays, survey_box
+from .survey import Survey, height_mask, in_box, point_arrays, survey_box
 
 NAME = "report.html"
 MAX_VIEWER_POINTS = 40000
@@ -126,7 +126,9 @@ def viewer_data(survey: Survey) -> dict[str, Any]:
     pts["units"] = "m" if survey.frame is not None else "model units"
     if survey.rec is not None and survey.rec.num_points3D():
         a = point_arrays(survey.rec)
-        idx = np.flatnonzero(in_box(a["xyz"], survey_box(survey)))
+        cams = np.array([p.centre_enu for p in survey.photos if p.centre_enu is not None])
+        keep = in_box(a["xyz"], survey_box(survey)) & height_mask(a["xyz"], cams.reshape(-1, 3))
+        idx = np.flatnonzero(keep)
         if len(idx) > MAX_VIEWER_POINTS:
             idx = np.sort(np.random.default_rng(0).choice(idx, MAX_VIEWER_POINTS, replace=False))
         pts["points"] = np.round(a["xyz"][idx], 2).ravel().tolist()

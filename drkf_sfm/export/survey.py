@@ -257,6 +257,21 @@ def survey_box(survey: Survey) -> tuple[np.ndarray, np.ndarray] | None:
     return focus_box(np.array(anchors).reshape(-1, 3))
 
 
+def height_mask(xyz: np.ndarray, anchors: np.ndarray, pad_ratio: float = 0.5,
+                min_pad: float = 10.0) -> np.ndarray:
+    """Mask of the points at plausible heights: within the 1-99 % height range of the points and
+    the heights of ``anchors`` (camera centres), padded by ``pad_ratio`` of that range (at least
+    ``min_pad``). A 3D view would otherwise frame a few points triangulated far below the
+    ground."""
+    if not len(xyz):
+        return np.ones(0, bool)
+    lo, hi = np.percentile(xyz[:, 2], [1, 99])
+    if len(anchors):
+        lo, hi = min(lo, float(np.min(anchors[:, 2]))), max(hi, float(np.max(anchors[:, 2])))
+    pad = max(pad_ratio * (hi - lo), min_pad)
+    return (xyz[:, 2] >= lo - pad) & (xyz[:, 2] <= hi + pad)
+
+
 def in_box(xyz: np.ndarray, box: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
     """Mask of the points whose x, y fall in ``box`` (all of them without a box)."""
     if box is None or not len(xyz):
