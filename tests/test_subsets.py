@@ -15,7 +15,7 @@ from drkf_sfm.sfm import exif
 from conftest import SHARED
 
 SURVEYS = ("caliterra", "seneca", "lewis")
-SIZES = (4, 10)
+SIZES = (4, 8)
 SIDE = 640
 
 

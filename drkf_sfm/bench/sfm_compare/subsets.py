@@ -6,7 +6,7 @@ survey's middle photo are reconstructed by ``reconstruct`` (defaults) and by pyc
 pipeline (exhaustive matching, incremental mapping, its defaults); the table compares photos
 registered (in the model kept: ours after its second pass, SIFT's largest), the models the
 mapper made, points and reprojection error (``pipelines/bench_subsets.py``; the CI test
-``tests/test_subsets.py`` runs the same on 640 px copies).
+``tests/test_subsets.py`` runs sizes 4 and 8 on 640 px copies).
 """
 
 from __future__ import annotations
