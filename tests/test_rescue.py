@@ -60,3 +60,20 @@ def test_no_second_pass_when_every_photo_registered(caliterra_recon, tmp_path):
                               tmp_path / "sparse" / "0", notes=notes)
     assert rec.num_reg_images() == len(CALITERRA_SUBSET)
     assert "rescue" not in notes
+
+
+def test_no_initial_pair_is_retried_with_a_relaxed_one(caliterra_recon, tmp_path, monkeypatch):
+    # An initial pair that no real pair can meet even after COLMAP's own two halvings (360 ->
+    # 90 degrees of triangulation) makes the first pass build nothing, as a few close photos of
+    # one spot do at COLMAP's 16 -> 4 degrees.
+    monkeypatch.setattr(mapping, "DEFAULT_INCREMENTAL",
+                        {**mapping.DEFAULT_INCREMENTAL, "mapper.init_min_tri_angle": 360.0})
+    database = caliterra_recon["out"] / "database.db"
+    assert mapping.run_mapping(database, caliterra_recon["images"], tmp_path / "a" / "sparse" / "0",
+                               rescue=False) is None
+    notes = {}
+    rec = mapping.run_mapping(database, caliterra_recon["images"], tmp_path / "b" / "sparse" / "0",
+                              notes=notes)
+    assert rec is not None and rec.num_reg_images() == len(CALITERRA_SUBSET)
+    assert notes["rescue"]["kept"] == "relaxed initial pair", notes
+    assert notes["rescue"]["relaxed"] == rescue.RELAXED_INIT

@@ -184,6 +184,19 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     models = _RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
                               random_seed, num_threads, options or {}, num_images)
     models = {k: m for k, m in (models or {}).items() if m.num_reg_images() > 0}
+    if not models and rescue and mapper == "incremental":
+        logger.info("[map] no initial pair found; trying once more with a relaxed initial pair "
+                    "(%s)", ", ".join(f"{k}={v}" for k, v in rescue_pass.RELAXED_INIT.items()))
+        shutil.rmtree(work, ignore_errors=True)
+        work.mkdir(parents=True)
+        models = _incremental(Path(database_path), Path(image_dir), work, use_priors,
+                              random_seed, num_threads,
+                              {**rescue_pass.RELAXED_INIT, **(options or {})}, num_images)
+        models = {k: m for k, m in (models or {}).items() if m.num_reg_images() > 0}
+        if notes is not None:
+            notes["rescue"] = {"tried": True, "relaxed": rescue_pass.RELAXED_INIT,
+                               "kept": "relaxed initial pair" if models else "none",
+                               "reason": "the first pass built no model"}
     if not models:
         logger.warning("Mapping: no model could be built (too few verified matches?).")
         return None

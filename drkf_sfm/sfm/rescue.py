@@ -6,7 +6,9 @@ models, mapping continues from the largest model (pycolmap's ``incremental_mappi
 models and photos with few matches join it where their matches allow. pycolmap 4 exposes no
 model merger; continuing the largest model is how the photos of a split survey end up in one
 model. The second model is kept only when it registers more photos and its mean reprojection
-error is at most ``MAX_ERROR_RISE`` times the first's; otherwise the first stays.
+error is at most ``MAX_ERROR_RISE`` times the first's; otherwise the first stays. When the
+first pass builds no model at all, mapping is tried once more with a relaxed initial pair
+(``RELAXED_INIT``).
 """
 
 from __future__ import annotations
@@ -29,6 +31,16 @@ RELAXED: dict[str, Any] = {
     "mapper.init_min_num_inliers": 50,          # [100] for a new model among the leftovers
 }
 MAX_ERROR_RISE = 1.05
+# When the first pass finds no initial pair at all. COLMAP relaxes its initial pair twice
+# itself (16 -> 8 -> 4 degrees of triangulation, 100 -> 25 inliers); a few close photos of one
+# spot can still see the ground under less (4 neighbouring lewis photos at full size: 0
+# registered by ours and by pycolmap's SIFT pipeline, although every pair verifies with
+# thousands of matches; 4 of 4 when COLMAP's relaxation starts here and goes down to 1 degree).
+# Bundle adjustment with the GPS priors still holds the model.
+RELAXED_INIT: dict[str, Any] = {
+    "mapper.init_min_tri_angle": 4.0,           # [16] degrees
+    "mapper.init_min_num_inliers": 50,          # [100]
+}
 
 
 def summary(rec: pycolmap.Reconstruction) -> dict[str, Any]:
