@@ -2,13 +2,13 @@
 
 import importlib.util
 import shutil
-import struct
 import time
 from pathlib import Path
 
 import pytest
 
 import drkf_sfm  # noqa: F401  (before any test imports pycolmap: drkf_sfm/_zlib.py)
+from drkf_sfm.sfm import exif
 
 _REPO = Path(__file__).resolve().parents[1]
 SHARED = next((p / "shared" for p in _REPO.parents if (p / "shared" / "datasets").is_dir()),
@@ -54,10 +54,6 @@ def load_pipeline(name: str):
 
 def exif_segment(jpeg: bytes) -> bytes:
     """The APP1 Exif segment (marker included) of a JPEG."""
-    i = 2
-    while i + 4 <= len(jpeg):
-        (length,) = struct.unpack(">H", jpeg[i + 2:i + 4])
-        if jpeg[i:i + 2] == b"\xff\xe1" and jpeg[i + 4:i + 10] == b"Exif\0\0":
-            return jpeg[i:i + 2 + length]
-        i += 2 + length
-    raise AssertionError("no Exif segment")
+    segment = exif.app1_segment(jpeg)
+    assert segment, "no Exif segment"
+    return segment

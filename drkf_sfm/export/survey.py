@@ -125,9 +125,7 @@ def _photo_names(image_dir: Path | None, keypoints: dict[str, int],
         names |= {im.name for im in rec.images.values()}
     if image_dir is not None:
         from ..features.images import list_images
-        for n in list_images(image_dir):
-            p = Path(n)
-            names.add(p.relative_to(image_dir).as_posix() if p.is_absolute() else p.as_posix())
+        names.update(list_images(image_dir))  # relative POSIX names, as in the database
     return sorted(names)
 
 

@@ -110,6 +110,18 @@ def read_exif(path: str | Path) -> dict[str, Any]:
     return {}
 
 
+def app1_segment(jpeg: bytes) -> bytes:
+    """The APP1 Exif segment (marker and length included) of a JPEG's bytes, b"" without one:
+    what a re-encoded copy needs to keep its EXIF (insert it after the SOI marker)."""
+    i = 2
+    while i + 4 <= len(jpeg) and jpeg[i] == 0xFF and jpeg[i + 1] not in (0xD9, 0xDA):
+        (length,) = struct.unpack(">H", jpeg[i + 2:i + 4])
+        if jpeg[i + 1] == 0xE1 and jpeg[i + 4:i + 10] == b"Exif\0\0":
+            return jpeg[i:i + 2 + length]
+        i += 2 + length
+    return b""
+
+
 def _dms(value: Any) -> float | None:
     if isinstance(value, list) and len(value) == 3:
         d, m, s = value

@@ -151,6 +151,11 @@ def _one_run(name: str, mapping_fn: Any, database_path: Path, image_dir: Path, w
     return models
 
 
+def _non_empty(models: Mapping[int, pycolmap.Reconstruction] | None
+               ) -> dict[int, pycolmap.Reconstruction]:
+    return {k: m for k, m in (models or {}).items() if m.num_reg_images() > 0}
+
+
 _RUNNERS = {"incremental": _incremental, "global": _global, "hierarchical": _hierarchical}
 
 
@@ -181,18 +186,17 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     use_priors = use_priors and database_has_priors(database_path)
     with pycolmap.Database.open(str(database_path)) as db:
         num_images = db.num_images()
-    models = _RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
-                              random_seed, num_threads, options or {}, num_images)
-    models = {k: m for k, m in (models or {}).items() if m.num_reg_images() > 0}
+    models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
+                                         random_seed, num_threads, options or {}, num_images))
     if not models and rescue and mapper == "incremental":
         logger.info("[map] no initial pair found; trying once more with a relaxed initial pair "
                     "(%s)", ", ".join(f"{k}={v}" for k, v in rescue_pass.RELAXED_INIT.items()))
         shutil.rmtree(work, ignore_errors=True)
         work.mkdir(parents=True)
-        models = _incremental(Path(database_path), Path(image_dir), work, use_priors,
-                              random_seed, num_threads,
-                              {**rescue_pass.RELAXED_INIT, **(options or {})}, num_images)
-        models = {k: m for k, m in (models or {}).items() if m.num_reg_images() > 0}
+        models = _non_empty(_incremental(Path(database_path), Path(image_dir), work, use_priors,
+                                         random_seed, num_threads,
+                                         {**rescue_pass.RELAXED_INIT, **(options or {})},
+                                         num_images))
         if notes is not None:
             notes["rescue"] = {"tried": True, "relaxed": rescue_pass.RELAXED_INIT,
                                "kept": "relaxed initial pair" if models else "none",

@@ -11,7 +11,7 @@ mapper made, points and reprojection error (``pipelines/bench_subsets.py``; the 
 
 from __future__ import annotations
 
-import struct
+import json
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -26,8 +26,7 @@ from ...sfm.database import set_colmap_verbosity
 
 def neighbours(image_dir: Path, n: int) -> list[str]:
     """The ``n`` photos nearest (by EXIF GPS) to the middle photo of the survey, sorted."""
-    names = [Path(m).relative_to(image_dir).as_posix() if Path(m).is_absolute() else m
-             for m in list_images(image_dir)]
+    names = list_images(image_dir)
     gps = {m: exif.read_gps(image_dir / m) for m in names}
     names = [m for m in names if gps[m] is not None]
     if not names:
@@ -36,19 +35,6 @@ def neighbours(image_dir: Path, n: int) -> list[str]:
     seed = xy[len(names) // 2]
     order = np.argsort(np.linalg.norm(xy - seed, axis=1), kind="stable")
     return sorted(names[i] for i in order[:n])
-
-
-def _app1(jpeg: bytes) -> bytes:
-    """The APP1 Exif segment (marker included) of a JPEG, or b"" without one."""
-    i = 2
-    while i + 4 <= len(jpeg) and jpeg[i] == 0xFF:
-        (length,) = struct.unpack(">H", jpeg[i + 2:i + 4])
-        if jpeg[i + 1] == 0xE1 and jpeg[i + 4:i + 10] == b"Exif\0\0":
-            return jpeg[i:i + 2 + length]
-        if jpeg[i + 1] == 0xDA:  # start of scan: no more headers
-            break
-        i += 2 + length
-    return b""
 
 
 def copy_photos(src: Path, names: Sequence[str], dst: Path, side: int | None = None) -> Path:
@@ -69,7 +55,7 @@ def copy_photos(src: Path, names: Sequence[str], dst: Path, side: int | None = N
                                                   interpolation=cv2.INTER_AREA),
                                [cv2.IMWRITE_JPEG_QUALITY, 95])
         enc = enc.tobytes()
-        out.write_bytes(enc[:2] + _app1((src / n).read_bytes()) + enc[2:])
+        out.write_bytes(enc[:2] + exif.app1_segment((src / n).read_bytes()) + enc[2:])
     return dst
 
 
@@ -98,8 +84,6 @@ def pycolmap_sift(images: Path, work: Path) -> dict[str, Any]:
 def ours(images: Path, output: Path, **settings: Any) -> dict[str, Any]:
     """``reconstruct`` with ``settings``: its model's photos, points and error, the models
     mapping made (``sparse/models``) and the camera model it kept."""
-    import json
-
     rec = reconstruct.run(images, output, **settings)
     report = json.loads((output / "report.json").read_text())
     models = output / "sparse" / "models"
