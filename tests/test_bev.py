@@ -12,7 +12,6 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
-import torch
 
 from drkf_sfm.bench import bev, pose
 from drkf_sfm.errors import UserError
@@ -347,7 +346,6 @@ def _render(ortho: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, w: i
     C = -R.T @ t
     s = -C[2] / rays[..., 2]
     X, Y = C[0] + s * rays[..., 0], C[1] + s * rays[..., 1]
-    n = ortho.shape[0]
     mx = ((X + 50) / GSD - 0.5).astype(np.float32)
     my = ((50 - Y) / GSD - 0.5).astype(np.float32)
     return cv2.remap(ortho, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)

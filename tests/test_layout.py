@@ -7,7 +7,7 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "drkf_sfm"
-MAX_LINES = 450  # "about 400": a module past this is doing two jobs
+MAX_LINES = 400  # a module past this is doing two jobs
 
 
 def _modules() -> dict[str, Path]:

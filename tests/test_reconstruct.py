@@ -15,7 +15,7 @@ import pytest
 
 from drkf_sfm import cli
 from drkf_sfm.errors import UserError
-from drkf_sfm.sfm import database, mapping, reconstruct
+from drkf_sfm.sfm import database, mapping, output_folder, reconstruct
 
 from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
 from conftest import CALITERRA_SUBSET as SUBSET  # noqa: E402
@@ -127,7 +127,7 @@ def test_map_command_rebuilds_model_from_database(run, tmp_path):
 
 
 def test_second_concurrent_run_is_stopped_by_the_lock(run):
-    with reconstruct.output_lock(run["out"]):
+    with output_folder.output_lock(run["out"]):
         code = subprocess.run(
             [sys.executable, "-m", "drkf_sfm.cli", "reconstruct", str(run["images"]),
              "--output", str(run["out"]), "--features", FEATURES],

@@ -22,7 +22,8 @@ from tqdm import tqdm
 from ..atomic import write_json
 from ..errors import UserError
 from .feature_store import FeatureStore, store_folder
-from .homography import SPLITS, AerialConfig, Sequence, load_split, parse_dataset
+from .aerial_views import AerialConfig
+from .homography import SPLITS, Sequence, load_split, parse_dataset
 from .metrics import THRESHOLDS, MMAAccumulator, PairResult, match_errors, pair_accuracy
 from .tables import homography_table
 

@@ -14,48 +14,19 @@ Layouts (hloc compatible, so hloc's readers and ours read each other's files):
   float16 keypoints lose 2-4 px on 20-45 MP frames and int16 overflows past 32767 keypoints.
   Readers accept hloc's float16/int16 files and its old ``_`` pair separator.
 
-Crash safety (hloc issue #40), the simplest scheme that a test can kill:
-
-1. One process writes, keeping the file open for the whole run and calling ``flush()`` after
-   every image or pair, so on disk the file is always a consistent HDF5 file up to the last
-   finished item.
-2. Each group gets the attribute ``done`` written last. ``open_output`` deletes groups without
-   it (and then-empty parents): those are the item that was being written when the run died.
-   HDF5 may write metadata to disk in any order between flushes, so a group that has the
-   marker but lacks a dataset, or whose arrays disagree in length, is deleted too (seen once
-   in the SIGKILL test under heavy load: a KeyError on reading back).
-3. The file is written with HDF5's default (earliest) format, not ``libver="latest"``: the
-   newer superblock records "open for writing" and a SIGKILLed writer leaves a file that HDF5
-   refuses to open without the ``h5clear`` tool. Killing a writer that flushes per item was
-   tested to leave a file that opens.
-4. If the file still cannot be opened (disk full, foreign corruption), it is renamed to
-   ``X.h5.corrupt-<time>`` with a warning and the run starts a new file: lost work, never a
-   crash loop. A file held by another process is a ``UserError`` instead (never renamed).
-
-Root attributes record ``drkf_kind`` (features / matches), ``drkf_format`` and ``drkf_conf``
-(the conf as canonical JSON); extending a file with a different conf raises ``UserError``
-naming both. Files without these attributes (hloc's) are readable, but not extended.
+Writing is crash-safe and resumable (``h5file``: one writer, a done-marker per group, repair
+on open); ``open_output`` and ``open_input`` are re-exported here.
 """
 
 from __future__ import annotations
 
 import json
-import logging
-import os
-import time
-from pathlib import Path
-from typing import Union
 
 import h5py
 import numpy as np
 
-from ..errors import UserError
-
-logger = logging.getLogger(__name__)
-
-FORMAT_VERSION = 1
-DONE = "done"
-H5Like = Union[str, Path, h5py.File]
+from .h5file import DONE, H5Like, handle, is_drkf, leaf_groups
+from .h5file import FORMAT_VERSION, check_output_path, open_input, open_output, repair  # noqa: F401
 
 
 # ---------------------------------------------------------------- names
@@ -85,191 +56,13 @@ def key_collisions(names) -> dict[str, str]:
     return out
 
 
-# ---------------------------------------------------------------- opening for writing
-
-def check_output_path(path: str | Path) -> Path:
-    """Create the parent folder and make sure ``path`` can be written; ``UserError`` if not."""
-    path = Path(path)
-    if path.is_dir():
-        raise UserError(f"output {path} is a folder, not a file")
-    blocker = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
-    if blocker is not None:
-        raise UserError(f"cannot create the folder of output {path}: {blocker} is a file")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"cannot create the folder of output {path}: {e.strerror or e}") from None
-    if not os.access(path.parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        raise UserError(f"output {path} is not writable")
-    return path
-
-
-def _is_drkf(f: h5py.File) -> bool:
-    return "drkf_kind" in f.attrs
-
-
-def _open_append(path: Path) -> h5py.File:
-    """Open ``path`` for appending; move an unreadable file aside and start a new one."""
-    if not path.exists():
-        return h5py.File(path, "w")
-    try:
-        return h5py.File(path, "a")
-    except OSError as e:
-        msg = str(e)
-        if "unable to lock" in msg or ("already open" in msg and "h5clear" not in msg):
-            raise UserError(f"{path} is open in another process (or in this one); "
-                            "wait for it to finish or pick another output") from None
-        bad = path.with_name(f"{path.name}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}")
-        path.rename(bad)
-        logger.warning(f"warning: {path} cannot be opened ({msg}); moved it to {bad.name} "
-                       "and starting a new file")
-        return h5py.File(path, "w")
-
-
-def open_output(path: str | Path, kind: str, conf_json: str, overwrite: bool = False) -> h5py.File:
-    """Open features/matches file ``path`` for writing with conf ``conf_json``.
-
-    Checks it is writable, deletes it first when ``overwrite``, refuses a file written with
-    another conf or by another tool, and removes half-written groups (see module doc).
-    """
-    path = check_output_path(path)
-    if overwrite and path.exists():
-        path.unlink()
-    f = _open_append(path)
-    try:
-        if not _is_drkf(f):
-            if len(f.keys()):
-                raise UserError(f"{path} was not written by drkf-sfm (no conf recorded); "
-                                "use --overwrite or another output file")
-            f.attrs["drkf_kind"] = kind
-            f.attrs["drkf_format"] = FORMAT_VERSION
-            f.attrs["drkf_conf"] = conf_json
-        old_kind = str(f.attrs["drkf_kind"])
-        old = str(f.attrs.get("drkf_conf", ""))
-        if old_kind != kind:
-            raise UserError(f"{path} is a {old_kind} file, not a {kind} file")
-        if old != conf_json:
-            raise UserError(f"{path} was written with {_label(old)}, not {_label(conf_json)}"
-                            f"{_difference(old, conf_json)}; use --overwrite or another output file")
-        removed = repair(f, kind)
-        if removed:
-            logger.warning(f"warning: {path}: removed {len(removed)} half-written group(s) "
-                           f"({', '.join(removed[:3])}) left by an interrupted run")
-        f.flush()
-    except BaseException:
-        f.close()
-        raise
-    return f
-
-
-def _difference(old_json: str, new_json: str) -> str:
-    """`` (model.version: a -> b)``: the settings that differ, when the labels look alike."""
-    def flat(d, prefix=""):
-        out = {}
-        for k, v in (d.items() if isinstance(d, dict) else ()):
-            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-        return out
-    try:
-        a, b = flat(json.loads(old_json)), flat(json.loads(new_json))
-    except (ValueError, TypeError):
-        return ""
-    diff = [f"{k}: {a.get(k)} -> {b.get(k)}" for k in sorted(set(a) | set(b))
-            if a.get(k) != b.get(k) and not k.startswith("output")]
-    return f" ({'; '.join(diff[:3])})" if diff else ""
-
-
-def _label(conf_json: str) -> str:
-    """A conf's ``output`` name (which encodes its settings), else the JSON itself."""
-    try:
-        return f"conf {json.loads(conf_json)['output']}"
-    except (ValueError, KeyError, TypeError):
-        return f"conf {conf_json or '(none)'}"
-
-
-def _leaf_groups(f: h5py.Group) -> list[h5py.Group]:
-    """Groups that directly hold datasets (an image's features, or a pair's matches)."""
-    out = []
-
-    def visit(group: h5py.Group):
-        subgroups = []
-        has_data = False
-        for item in group.values():
-            if isinstance(item, h5py.Dataset):
-                has_data = True
-            elif isinstance(item, h5py.Group):
-                subgroups.append(item)
-        if has_data:
-            out.append(group)
-        for g in subgroups:
-            visit(g)
-
-    visit(f)
-    return out
-
-
-# What a finished item holds. HDF5 may write metadata to disk in any order between flushes, so
-# after a SIGKILL a group can carry its done-marker while a dataset is missing or cut short.
-_REQUIRED = {"features": ("keypoints", "descriptors", "image_size"), "matches": ("matches0",)}
-
-
-def _complete(g: h5py.Group, kind: str | None) -> bool:
-    if DONE not in g.attrs:
-        return False
-    try:
-        if kind == "features":
-            n = g["keypoints"].shape[0]
-            return g["descriptors"].shape[-1] == n and g["image_size"].shape == (2,) and \
-                all(g[k].shape[:1] == (n,) for k in g if isinstance(g[k], h5py.Dataset)
-                    and k not in ("descriptors", "image_size", "keypoints"))
-        return all(k in g for k in _REQUIRED.get(kind, ()))
-    except (KeyError, OSError, ValueError):
-        return False
-
-
-def repair(f: h5py.File, kind: str | None = None) -> list[str]:
-    """Delete unfinished groups (no done-marker or, for ``kind``, missing / inconsistent
-    datasets) and empty groups; returns the removed names."""
-    removed = [g.name.lstrip("/") for g in _leaf_groups(f) if g.name != "/" and not _complete(g, kind)]
-    for name in removed:
-        del f[name]
-
-    def prune(group: h5py.Group) -> bool:  # True if the group is now empty
-        for key in list(group.keys()):
-            item = group[key]
-            if isinstance(item, h5py.Group) and DONE not in item.attrs and prune(item):
-                removed.append(item.name.lstrip("/"))
-                del group[key]
-        return len(group) == 0
-
-    prune(f)
-    return removed
-
-
-def _handle(file_or_path: H5Like, mode: str = "r"):
-    """(file, should_close) for a path or an already open file."""
-    if isinstance(file_or_path, (h5py.File, h5py.Group)):
-        return file_or_path, False
-    path = Path(file_or_path)
-    if mode == "r" and not path.exists():
-        raise UserError(f"{path} does not exist")
-    try:
-        return h5py.File(path, mode), True
-    except OSError as e:
-        raise UserError(f"cannot open {path}: {e}") from None
-
-
-def open_input(path: str | Path) -> h5py.File:
-    """Open a features/matches file read-only; ``UserError`` if missing or unreadable."""
-    return _handle(path)[0]
-
+# ---------------------------------------------------------------- features
 
 def _replace_group(f: h5py.File, key: str) -> h5py.Group:
     if key in f:
         del f[key]
     return f.create_group(key)
 
-
-# ---------------------------------------------------------------- features
 
 def write_features(file_or_path: H5Like, name: str, pred: dict, image_size, *,
                    uncertainty: float | None = None) -> None:
@@ -279,7 +72,7 @@ def write_features(file_or_path: H5Like, name: str, pred: dict, image_size, *,
     pixels. Any other 1-D per-keypoint array in ``pred`` (``scales``, ``oris``) is written too.
     The done-marker goes last, then the file is flushed.
     """
-    f, close = _handle(file_or_path, "a")
+    f, close = handle(file_or_path, "a")
     try:
         kp = np.asarray(pred["keypoints"], np.float32).reshape(-1, 2)
         n = len(kp)
@@ -313,7 +106,7 @@ def read_features(file_or_path: H5Like, name: str) -> dict[str, np.ndarray]:
     Reads hloc files too: float16 arrays are cast to float32, ``keypoint_scores`` (DISK,
     ALIKED) becomes ``scores``, missing scores are zeros.
     """
-    f, close = _handle(file_or_path)
+    f, close = handle(file_or_path)
     try:
         if name not in f:
             raise KeyError(f"no features for image {name!r} in {f.filename}")
@@ -339,10 +132,10 @@ def read_features(file_or_path: H5Like, name: str) -> dict[str, np.ndarray]:
 
 def list_names(file_or_path: H5Like) -> list[str]:
     """Image names with complete features (all groups for files not written by drkf-sfm)."""
-    f, close = _handle(file_or_path)
+    f, close = handle(file_or_path)
     try:
-        strict = _is_drkf(f)
-        return sorted(g.name.lstrip("/") for g in _leaf_groups(f)
+        strict = is_drkf(f)
+        return sorted(g.name.lstrip("/") for g in leaf_groups(f)
                       if g.name != "/" and (not strict or DONE in g.attrs))
     finally:
         if close:
@@ -351,7 +144,7 @@ def list_names(file_or_path: H5Like) -> list[str]:
 
 def read_conf(file_or_path: H5Like) -> dict | None:
     """The conf recorded in a drkf-sfm file, or None (hloc file)."""
-    f, close = _handle(file_or_path)
+    f, close = handle(file_or_path)
     try:
         conf = f.attrs.get("drkf_conf")
         return json.loads(conf) if conf is not None else None
@@ -364,7 +157,7 @@ def read_conf(file_or_path: H5Like) -> dict | None:
 
 def write_matches(h5file: H5Like, a: str, b: str, matches0, scores0) -> None:
     """Write pair (a, b): ``matches0`` int32 (N0,) (-1 = none), ``matching_scores0`` float32."""
-    f, close = _handle(h5file, "a")
+    f, close = handle(h5file, "a")
     try:
         m = np.asarray(matches0).reshape(-1)
         s = np.asarray(scores0, np.float32).reshape(-1)
@@ -382,7 +175,7 @@ def write_matches(h5file: H5Like, a: str, b: str, matches0, scores0) -> None:
 
 def find_pair(f: h5py.File, a: str, b: str) -> tuple[str, bool] | None:
     """(key, reversed) of pair (a, b) stored in any order or separator, else None."""
-    strict = _is_drkf(f)
+    strict = is_drkf(f)
     for key, rev in ((names_to_pair(a, b), False), (names_to_pair(b, a), True),
                      (names_to_pair_old(a, b), False), (names_to_pair_old(b, a), True)):
         if key in f and isinstance(f[key], h5py.Group) and "matches0" in f[key]:
@@ -393,7 +186,7 @@ def find_pair(f: h5py.File, a: str, b: str) -> tuple[str, bool] | None:
 
 def has_pair(file_or_path: H5Like, a: str, b: str) -> bool:
     """Whether pair (a, b) is stored complete, in either order."""
-    f, close = _handle(file_or_path)
+    f, close = handle(file_or_path)
     try:
         return find_pair(f, a, b) is not None
     finally:
@@ -407,7 +200,7 @@ def read_matches(file_or_path: H5Like, a: str, b: str) -> tuple[np.ndarray, np.n
     Finds the pair stored as (a, b) or (b, a) (then swaps the columns), with the ``/`` or the
     old ``_`` separator; reads hloc's int16/float16 datasets. ``KeyError`` if absent.
     """
-    f, close = _handle(file_or_path)
+    f, close = handle(file_or_path)
     try:
         found = find_pair(f, a, b)
         if found is None:

@@ -57,6 +57,14 @@ def list_images(image_dir: Path) -> list[str]:
     return sorted(names)
 
 
+def image_names(image_dir: str | Path) -> list[str]:
+    """``list_images`` of a folder that must hold at least one image (``UserError`` if not)."""
+    names = list_images(Path(image_dir))
+    if not names:
+        raise UserError(f"no images (jpg, png, tif) in {image_dir}")
+    return names
+
+
 def to_uint8(image: np.ndarray) -> np.ndarray:
     """Scale a grayscale image of any depth to uint8.
 

@@ -157,14 +157,16 @@ def _import(args: argparse.Namespace) -> int:
 
 
 def _map(args: argparse.Namespace) -> int:
+    from ..features.images import image_names
     from . import exif, reconstruct
+    from .output_folder import output_lock, prepare_output
 
     if not args.database.is_file():
         raise UserError(f"the database {args.database} does not exist")
-    names = reconstruct.image_names(args.images)
-    out = reconstruct.prepare_output(args.output)
+    names = image_names(args.images)
+    out = prepare_output(args.output)
     gps = {n: exif.read_gps(args.images / n) for n in names}
-    with reconstruct.output_lock(out):
+    with output_lock(out):
         rec = reconstruct.map_and_register(args.database, args.images, out, gps,
                                            use_priors=not args.no_priors,
                                            verbose=args.verbose,

@@ -15,14 +15,12 @@ whose inputs did not change is skipped. EXIF is read once, into a ``Survey``.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import logging
-import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 import pycolmap
@@ -30,8 +28,10 @@ import pycolmap
 from .. import export
 from ..errors import UserError
 from ..features import h5io
+from ..features.images import image_names
 from . import camera_model as camera_models
 from . import database, georef, mapping, report
+from .output_folder import output_lock, prepare_output
 from .stages import Stages, digest, file_digest
 from .survey import Survey
 
@@ -86,68 +86,6 @@ class ReconstructConf:
 
         if self.executor not in ENGINES:
             raise UserError(f"--executor must be one of {', '.join(ENGINES)}, not {self.executor!r}")
-
-
-@contextlib.contextmanager
-def output_lock(output_dir: Path) -> Iterator[None]:
-    """Hold ``OUT/.lock`` for the run; a second concurrent run stops with a clear message.
-
-    An OS-level lock (flock) is released by the kernel when the process dies, so a crashed
-    run never leaves a stale lock behind.
-    """
-    path = output_dir / ".lock"
-    try:
-        f = open(path, "a+")
-    except OSError as e:
-        raise UserError(f"cannot write to the output folder {output_dir}: {e.strerror}") from e
-    try:
-        try:
-            import fcntl
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except ImportError:  # no flock (Windows): best effort, no lock
-            pass
-        except OSError:
-            f.seek(0)
-            pid = f.read().strip() or "?"
-            raise UserError(f"another drkf-sfm run (pid {pid}) is using {output_dir}; wait for "
-                            "it to finish or choose another --output") from None
-        f.seek(0)
-        f.truncate()
-        f.write(f"{os.getpid()}\n")
-        f.flush()
-        yield
-    finally:
-        f.close()
-
-
-def prepare_output(output_dir: str | Path) -> Path:
-    output_dir = Path(output_dir)
-    if output_dir.exists() and not output_dir.is_dir():
-        raise UserError(f"the output {output_dir} exists and is not a folder")
-    try:
-        output_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"cannot create the output folder {output_dir}: {e.strerror}") from e
-    if not os.access(output_dir, os.W_OK | os.X_OK):
-        raise UserError(f"cannot write to the output folder {output_dir}")
-    return output_dir
-
-
-def image_names(image_dir: str | Path) -> list[str]:
-    from ..features.images import list_images
-
-    image_dir = Path(image_dir)
-    if not image_dir.exists():
-        raise UserError(f"the image folder {image_dir} does not exist")
-    if not image_dir.is_dir():
-        raise UserError(f"{image_dir} is not a folder")
-    names = []
-    for n in list_images(image_dir):
-        p = Path(n)
-        names.append(p.relative_to(image_dir).as_posix() if p.is_absolute() else p.as_posix())
-    if not names:
-        raise UserError(f"no images (jpg, png, tif) in {image_dir}")
-    return sorted(names)
 
 
 def map_and_register(database_path: str | Path, image_dir: str | Path, output_dir: str | Path,

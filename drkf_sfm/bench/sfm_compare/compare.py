@@ -19,8 +19,10 @@ from typing import Any, Mapping
 import pycolmap
 
 from ...atomic import write_text
-from ...sfm import exif, georef, mapping, reconstruct, report
+from ...features.images import image_names
+from ...sfm import exif, georef, mapping, report
 from ...sfm.database import set_colmap_verbosity
+from ...sfm.output_folder import prepare_output
 from ..tables import sfm_summary_markdown
 from .common import log, read_json
 from .ours import run_ours
@@ -112,8 +114,8 @@ def run(images: str | Path, output: str | Path, options: BenchOptions | None = N
     """
     o = options or BenchOptions()
     set_colmap_verbosity(False)
-    names = reconstruct.image_names(images)
-    out = reconstruct.prepare_output(output)
+    names = image_names(images)
+    out = prepare_output(output)
     images = Path(images).resolve()
     gps = {n: exif.read_gps(images / n) for n in names}
     # our pipeline's ENU origin is the median over these same EXIF positions
