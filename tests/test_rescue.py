@@ -1,11 +1,13 @@
-"""sfm.rescue: a photo the first mapping pass leaves out joins the model in the second pass."""
+"""sfm.rescue: a photo the first mapping pass leaves out joins the model in the second pass;
+a photo placed far from its GPS is left out."""
 
+import json
 import shutil
 
 import numpy as np
 import pycolmap
 
-from drkf_sfm.sfm import mapping, rescue
+from drkf_sfm.sfm import exif, mapping, reconstruct, rescue
 
 from conftest import CALITERRA_SUBSET
 
@@ -77,3 +79,36 @@ def test_no_initial_pair_is_retried_with_a_relaxed_one(caliterra_recon, tmp_path
     assert rec is not None and rec.num_reg_images() == len(CALITERRA_SUBSET)
     assert notes["rescue"]["kept"] == "relaxed initial pair", notes
     assert notes["rescue"]["relaxed"] == rescue.RELAXED_INIT
+
+
+def test_a_photo_placed_far_from_its_gps_is_left_out(caliterra_recon, tmp_path):
+    # The real model, its GPS with one photo moved 3.3 km north: after the robust Sim3 that
+    # photo sits thousands of metres from its GPS (as a photo placed on the wrong copy of a
+    # repetitive scene does) and is de-registered, with its reason in the report.
+    out = tmp_path / "out"
+    shutil.copytree(caliterra_recon["out"], out, ignore=shutil.ignore_patterns(".lock"))
+    images = caliterra_recon["images"]
+    gps = {n: exif.read_gps(images / n) for n in CALITERRA_SUBSET}
+    moved = CALITERRA_SUBSET[5]
+    lat, lon, alt = gps[moved]
+    gps[moved] = (lat + 0.03, lon, alt)
+    observations = {im.name: im.num_points3D for im in caliterra_recon["rec"].images.values()}
+
+    rec = reconstruct.map_and_register(out / "database.db", images, out, gps, skip_mapping=True)
+
+    assert not rec.find_image_with_name(moved).has_pose
+    assert rec.num_reg_images() == len(CALITERRA_SUBSET) - 1
+    assert all(p.track.length() >= 2 and all(e.image_id != rec.find_image_with_name(moved).image_id
+                                             for e in p.track.elements) for p in rec.points3D.values())
+    kept = {im.name: im.num_points3D for im in rec.images.values() if im.has_pose}
+    assert all(kept[n] > 0.8 * observations[n] for n in kept)  # the others keep their points
+    report = json.loads((out / "report.json").read_text())
+    assert report["registered"] == len(CALITERRA_SUBSET) - 1
+    assert report["dropped_far_from_gps"][moved] > 3000
+    assert report["left_out"][moved].startswith("misregistered: placed 3,")
+    assert moved not in report["georegistration"]["per_image"]
+    assert report["georegistration"]["residuals"]["horizontal_m"]["max"] < 20
+    again = reconstruct.map_and_register(out / "database.db", images, out, gps, skip_mapping=True)
+    assert again.num_reg_images() == len(CALITERRA_SUBSET) - 1  # a re-run keeps the record
+    assert json.loads((out / "report.json").read_text())["dropped_far_from_gps"] == \
+        report["dropped_far_from_gps"]

@@ -112,6 +112,9 @@ def test_collinear_tracks_are_refused_and_two_strips_are_not():
     strips = np.concatenate([line, line + [0, 25, 0]])
     assert georef.degenerate_reason(strips) is None
     assert "at least 3" in georef.degenerate_reason(line[:2])
+    # one glitched fix far off the line decides neither way: the robust Sim3 ignores it
+    assert "collinear" in georef.degenerate_reason(np.concatenate([line, [[40, 400, 9]]]))
+    assert georef.degenerate_reason(np.concatenate([strips, [[40, 3000, 9]]])) is None
 
 
 def _synthetic_model(enu: np.ndarray, model_from_enu: pycolmap.Sim3d | None = None
@@ -321,7 +324,6 @@ def test_suspect_images_flag_far_off_cameras_only():
     res["edge.jpg"] = (60.0, 3.0)   # far for this survey, but under the 100 m floor
     geo = georef.GeoResult((0.0, 0.0, 0.0), True, residuals=res)
     assert geo.suspects() == ["bad.jpg"]
-    assert geo.to_dict()["suspect_images"] == ["bad.jpg"]
     assert georef.GeoResult(None, False).suspects() == []
 
 

@@ -97,10 +97,6 @@ def _top_view_figure(survey: Survey) -> Any:
     if reg:
         c = np.array([p.centre_enu for p in reg])
         ax.scatter(c[:, 0], c[:, 1], c="tab:blue", s=18, label="camera centres")
-        sus = np.array([p.centre_enu for p in reg if p.suspect]).reshape(-1, 3)
-        if len(sus):
-            ax.scatter(sus[:, 0], sus[:, 1], facecolors="none", edgecolors="tab:orange",
-                       s=120, lw=2, label="suspect (far from GPS)")
     lost = [gps[p.name] for p in survey.photos if not p.registered and p.name in gps]
     if lost:
         lo = np.array(lost)

@@ -41,7 +41,6 @@ def properties(p: Photo, survey: Survey) -> dict[str, Any]:
         "camera_lat": None, "camera_lon": None, "camera_height_m": None,
         "gps_lat": None, "gps_lon": None, "gps_alt_m": None,
         "residual_horizontal_m": _r(p.residual_h, 3), "residual_vertical_m": _r(p.residual_v, 3),
-        "suspect": p.suspect,
         "keypoints": p.keypoints, "verified_pairs": p.verified_pairs,
         "verified_matches": p.verified_matches, "observations": p.observations,
     }

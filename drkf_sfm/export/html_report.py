@@ -110,7 +110,8 @@ def _georef(survey: Survey) -> str:
             ["GPS inliers", f"{g.get('num_inliers')} of {g.get('num_images_with_gps')}"],
             ["vertical", g.get("vertical", "")],
             ["mean view tilt from nadir", _f(g.get("mean_view_tilt_from_nadir_deg"), ".1f", " deg")],
-            ["suspect photos (far from GPS)", ", ".join(g.get("suspect_images") or []) or "none"]]
+            ["left out, placed far from their GPS", ", ".join(survey.report.get("dropped_far_from_gps") or [])
+             or "none"]]
     return _table(["", ""], rows)
 
 
@@ -141,7 +142,7 @@ def viewer_data(survey: Survey) -> dict[str, Any]:
             continue
         view = survey.rec.find_image_with_name(p.name).viewing_direction()
         g = np.round(p.gps_enu, 2).tolist() if p.gps_enu is not None else [None] * 3
-        pts["cameras"].append([*np.round(p.centre_enu, 2).tolist(), int(p.suspect), 1, *g,
+        pts["cameras"].append([*np.round(p.centre_enu, 2).tolist(), *g,
                                *np.round(view, 3).tolist()])
     return pts
 
@@ -152,7 +153,7 @@ def _viewer(survey: Survey) -> str:
     data = json.dumps(vd, separators=(",", ":")).replace("</", "<\\/")
     js = resources.files(__package__).joinpath("viewer.js").read_text(encoding="utf-8")
     return (f'<p>{len(vd["points"]) // 3} points shown. Drag to orbit, shift-drag to '
-            'pan, wheel to zoom, double-click to reset. Blue: cameras (orange: suspect), '
+            'pan, wheel to zoom, double-click to reset. Blue: cameras, '
             'red crosses: EXIF GPS (black: photo not registered), red lines: residuals.</p>'
             '<p><button id="viewer-top">top</button> <button id="viewer-oblique">oblique'
             '</button> <button id="viewer-side">side</button> <label><input type="checkbox" '
@@ -166,7 +167,7 @@ def _viewer(survey: Survey) -> str:
 def _photos(survey: Survey) -> str:
     rows = []
     for p in survey.photos:
-        state = "suspect" if p.suspect else "yes" if p.registered else "no"
+        state = "yes" if p.registered else "no"
         rows.append([p.name, state, p.keypoints if p.keypoints is not None else "n/a",
                      p.verified_pairs, p.verified_matches, p.observations,
                      _f(p.residual_h, ".2f"), _f(p.residual_v, ".2f"),
@@ -179,12 +180,9 @@ def _photos(survey: Survey) -> str:
 
 def _failed(survey: Survey) -> str:
     lost = [p for p in survey.photos if not p.registered]
-    sus = [p for p in survey.photos if p.suspect]
-    if not lost and not sus:
-        return '<p class="ok">Every photo was registered; none sits far from its GPS.</p>'
+    if not lost:
+        return '<p class="ok">Every photo was registered.</p>'
     rows = [[p.name, p.why] for p in lost]
-    rows += [[p.name, f"registered, but {p.residual_h:.1f} m from its GPS: likely "
-                      "misregistered, or a GPS glitch"] for p in sus]
     return '<div id="failed">' + _table(["photo", "why"], rows) + "</div>"
 
 

@@ -3,7 +3,7 @@
 Placemarks sit where ``cameras.geojson`` puts them (camera centre, else EXIF GPS) and are
 clamped to the ground: KML altitudes are above the geoid, ours are heights over the WGS84
 ellipsoid, and a pin tens of metres underground helps nobody. Heights are in the description.
-Green: registered; orange: registered but far from its GPS (suspect); red: not registered.
+Green: registered; red: not registered.
 """
 
 from __future__ import annotations
@@ -18,12 +18,12 @@ from .survey import Photo, Survey
 NAME = "cameras.kml"
 KML_NS = "http://www.opengis.net/kml/2.2"
 # KML colours are aabbggrr.
-STYLES = {"registered": "ff3cb44b", "suspect": "ff0082f5", "unregistered": "ff3c14dc"}
+STYLES = {"registered": "ff3cb44b", "unregistered": "ff3c14dc"}
 ICON = "https://maps.google.com/mapfiles/kml/shapes/placemark_circle.png"
 
 
 def _style_of(p: Photo) -> str:
-    return "suspect" if p.suspect else "registered" if p.registered else "unregistered"
+    return "registered" if p.registered else "unregistered"
 
 
 def _sub(parent: ET.Element, tag: str, text: str | None = None, **attrib: str) -> ET.Element:

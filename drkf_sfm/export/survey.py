@@ -42,7 +42,6 @@ class Photo:
     gps_enu: np.ndarray | None = None    # ``gps`` in the model's ENU frame (geo-registered only)
     residual_h: float | None = None      # horizontal / vertical distance to GPS (m)
     residual_v: float | None = None
-    suspect: bool = False                # far from its GPS after registration
     keypoints: int | None = None
     verified_pairs: int = 0              # pairs with >= 1 geometrically verified match
     verified_matches: int = 0            # verified matches summed over those pairs
@@ -130,8 +129,11 @@ def _photo_names(image_dir: Path | None, keypoints: dict[str, int],
 
 
 def _why(p: Photo, have_features: set[str] | None, in_database: bool,
-         other_model: str | None) -> str:
+         other_model: str | None, dropped_m: float | None = None) -> str:
     """The first stage at which the photo dropped out, in words a pilot can act on."""
+    if dropped_m is not None:
+        return (f"misregistered: placed {dropped_m:,.0f} m from its GPS, so left out (a "
+                "repetitive scene, or a GPS glitch: check its position)")
     if have_features is not None and p.name not in have_features:
         return ("no features: the photo could not be read or is too small (or it was added "
                 "to the folder after the run)")
@@ -175,7 +177,6 @@ def load(output_dir: str | Path, image_dir: str | Path | None = None,
         have_features = set(h5io.list_names(output_dir / "features.h5"))
     others = _other_models(output_dir)
     per_image = geo.get("per_image", {})
-    suspects = set(geo.get("suspect_images", []))
 
     survey = Survey(output_dir, image_dir, report, rec, frame, pairs=pairs)
     for name in _photo_names(image_dir, keypoints, rec):
@@ -193,7 +194,6 @@ def load(output_dir: str | Path, image_dir: str | Path | None = None,
         if name in per_image:
             p.residual_h = float(per_image[name]["horizontal_m"])
             p.residual_v = float(per_image[name]["vertical_m"])
-        p.suspect = name in suspects
         survey.photos.append(p)
     # A fix without altitude gets georef's one rule (the median of the others), so positions
     # and residuals here are those geo-registration computed.
@@ -212,7 +212,8 @@ def load(output_dir: str | Path, image_dir: str | Path | None = None,
             by_name[name].best_pair_matches = max(by_name[name].best_pair_matches, n)
     for p in survey.photos:
         if not p.registered:
-            p.why = _why(p, have_features, p.name in keypoints, others.get(p.name))
+            p.why = _why(p, have_features, p.name in keypoints, others.get(p.name),
+                         report.get("dropped_far_from_gps", {}).get(p.name))
     if image_dir is None:
         logger.warning("No photo folder given: cameras.geojson/kml have no EXIF GPS positions "
                        "and photos that never reached the database are not listed.")

@@ -72,8 +72,8 @@
     ctx.lineWidth = dpr;
     if (showGps.checked) {
       cams.forEach(function (c) {   // residual: camera centre to its GPS
-        if (c[5] === null) return;
-        project(c[0], c[1], c[2], a); project(c[5], c[6], c[7], b);
+        if (c[3] === null) return;
+        project(c[0], c[1], c[2], a); project(c[3], c[4], c[5], b);
         ctx.strokeStyle = "rgba(214,39,40,0.9)";
         ctx.beginPath(); ctx.moveTo(a[0], a[1]); ctx.lineTo(b[0], b[1]); ctx.stroke();
       });
@@ -88,10 +88,10 @@
     cams.forEach(function (c) {
       project(c[0], c[1], c[2], a);
       // short line along the viewing direction, then the centre as a dot
-      project(c[0] + c[8] * radius * 0.04, c[1] + c[9] * radius * 0.04, c[2] + c[10] * radius * 0.04, b);
+      project(c[0] + c[6] * radius * 0.04, c[1] + c[7] * radius * 0.04, c[2] + c[8] * radius * 0.04, b);
       ctx.strokeStyle = "rgb(31,119,180)";
       ctx.beginPath(); ctx.moveTo(a[0], a[1]); ctx.lineTo(b[0], b[1]); ctx.stroke();
-      ctx.fillStyle = c[3] ? "rgb(255,127,14)" : "rgb(31,119,180)";
+      ctx.fillStyle = "rgb(31,119,180)";
       ctx.beginPath(); ctx.arc(a[0], a[1], 3.5 * dpr, 0, 2 * Math.PI); ctx.fill();
     });
     // scale bar: the largest power of ten (x1, 2, 5) shorter than a fifth of the canvas

@@ -88,7 +88,11 @@ def degenerate_reason(positions: np.ndarray) -> str | None:
     """Why these positions cannot fix a similarity transform, or None if they can."""
     if len(positions) < 3:
         return f"only {len(positions)} images with GPS (need at least 3)"
-    s = spread(positions)
+    # One glitched fix kilometres away would make any survey look like a line; the robust
+    # Sim3 ignores it, so the shape test does too (same rule as ``GeoResult.suspects``).
+    p = np.asarray(positions, dtype=np.float64)
+    d = np.linalg.norm(p[:, :2] - np.median(p[:, :2], axis=0), axis=1)
+    s = spread(p[d <= max(SUSPECT_MIN_M, SUSPECT_FACTOR * float(np.median(d)))])
     if s[1] < max(MIN_SPREAD_RATIO * s[0], MIN_SPREAD_M):
         return (f"GPS positions are nearly collinear (spread {s[0]:.1f} / {s[1]:.1f} / "
                 f"{s[2]:.1f} m): the roll about the flight line is undetermined")
@@ -147,8 +151,24 @@ class GeoResult:
             d["residuals"] = self.stats()
             d["per_image"] = {n: {"horizontal_m": h, "vertical_m": v}
                               for n, (h, v) in sorted(self.residuals.items())}
-            d["suspect_images"] = self.suspects()
         return d
+
+
+def drop_suspects(rec: pycolmap.Reconstruction, geo: GeoResult) -> dict[str, float]:
+    """De-register ``geo.suspects()`` from ``rec`` (their observations go with them) and forget
+    their residuals; returns {name: horizontal distance to its GPS (m)}.
+
+    A camera hundreds of metres and ten medians away from its GPS is almost always placed on
+    the wrong copy of a repetitive scene; a photo left out is a smaller harm to a survey than
+    one drawn in the wrong place, and the report says which was dropped and why.
+    """
+    dropped = {}
+    for name in geo.suspects():
+        image = rec.find_image_with_name(name)
+        if image is not None and image.has_pose:
+            rec.deregister_frame(image.frame_id)
+            dropped[name] = round(float(geo.residuals.pop(name)[0]), 1)
+    return dropped
 
 
 def residuals(rec: pycolmap.Reconstruction, gps_enu: Mapping[str, np.ndarray]

@@ -115,6 +115,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                                       use_priors=use_priors, verbose=verbose,
                                       options=mapper_options, mapper=mapper, notes=timer.data)
         timer.data.pop("camera_model", None)
+        timer.data.pop("dropped_far_from_gps", None)
         if rec is not None and camera_model == camera_models.AUTO:
             with timer.timed("camera_model"):
                 rec, decision = camera_models.refine(rec)
@@ -127,17 +128,19 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         with timer.timed("georef"):
             geo = georef.georegister(rec, gps, max_error=max_error, vertical=vertical)
         if geo.registered:
+            dropped = georef.drop_suspects(rec, geo)
+            if dropped:
+                timer.data["dropped_far_from_gps"] = dropped
+                timer.save()  # the saved model no longer has them: a re-run must still know
+                logger.warning("warning: %d photo(s) were placed far from their GPS (misregistered, "
+                               "or a GPS glitch) and are left out: %s", len(dropped),
+                               ", ".join(f"{n} ({d:.0f} m)" for n, d in list(dropped.items())[:5]))
             mapping.write_model(rec, model_dir)
             s = geo.stats()
             logger.info("[georef] registered to GPS (%d/%d inliers): horizontal residual "
                         "median %.1f m, vertical median %.1f m", geo.num_inliers,
                         len(geo.residuals), s["horizontal_m"]["median"],
                         s["vertical_m"]["median"])
-            bad = geo.suspects()
-            if bad:
-                logger.warning("warning: %d image(s) sit far from their GPS after registration "
-                               "(likely misregistered, or a GPS glitch): %s", len(bad),
-                               ", ".join(f"{n} ({geo.residuals[n][0]:.0f} m)" for n in bad[:5]))
     elif rec is not None:
         geo = georef.GeoResult(None, False, "no image has GPS")
         logger.warning("No image has GPS: the model is in an arbitrary frame and scale.")
@@ -145,7 +148,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     with timer.timed("report"):
         report.write_ply(rec, output_dir)
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
-    for key in ("camera_model", "rescue"):
+    for key in ("camera_model", "rescue", "dropped_far_from_gps"):
         if key in timer.data:
             rep[key] = timer.data[key]
     report.write_json(output_dir / "report.json", rep)
