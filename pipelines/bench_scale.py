@@ -26,6 +26,8 @@ def main() -> None:
     p.add_argument("--map-max", type=int, default=2000,
                    help="map (all mappers) only the surveys up to this size")
     p.add_argument("--mappers", nargs="+", choices=MAPPERS, default=list(MAPPERS))
+    p.add_argument("--camera-model", default="PINHOLE",
+                   help="camera model of the database (PINHOLE: the simulator's own)")
     p.add_argument("--executor", choices=("dask", "ray"), default=None,
                    help="also run extract and match on this engine's local cluster")
     args = p.parse_args()
@@ -35,9 +37,10 @@ def main() -> None:
     runs: list[scale.StageRun] = []
     for n in args.sizes:
         runs += scale.bench_size(n, args.output, args.mappers if n <= args.map_max else [],
-                                 args.executor)
+                                 args.executor, camera_model=args.camera_model)
         scale.write_results(args.output / "results.json", runs,
-                            {"commit": commit, "sizes": args.sizes})
+                            {"commit": commit, "sizes": args.sizes,
+                                             "camera_model": args.camera_model})
     print(scale.summary(runs))
 
 

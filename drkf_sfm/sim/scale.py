@@ -59,8 +59,9 @@ def run_stage(stage: str, photos: int, argv: list[str], log: Path) -> StageRun:
 
 
 def bench_size(n: int, root: Path, mappers: list[str], executor: str | None,
-               seed: int = 0) -> list[StageRun]:
-    """Every stage on a simulated survey of ``n`` photos at 640x480 under ``root/n``."""
+               seed: int = 0, camera_model: str = "PINHOLE") -> list[StageRun]:
+    """Every stage on a simulated survey of ``n`` photos at 640x480 under ``root/n``; the
+    database's cameras are ``camera_model`` (default the simulator's own, PINHOLE)."""
     base = root / f"survey_{n}"
     base.mkdir(parents=True, exist_ok=True)
     log = base / "bench.log"
@@ -93,7 +94,7 @@ def bench_size(n: int, root: Path, mappers: list[str], executor: str | None,
     db.unlink(missing_ok=True)
     runs.append(run_stage("import", n, ["import", str(images), "--database", str(db),
                                         "--features", str(feats), "--matches", str(matches),
-                                        "--pairs", str(pairs), "--camera-model", "PINHOLE"], log))
+                                        "--pairs", str(pairs), "--camera-model", camera_model], log))
     for m in mappers:
         out = base / f"map_{m}"
         r = run_stage(f"map[{m}]", n, ["map", str(images), "--database", str(db), "-o", str(out),

@@ -5,7 +5,8 @@ goes wrong first. For each survey and size ``n``, the ``n`` photos nearest (by G
 survey's middle photo are reconstructed by ``reconstruct`` (defaults) and by pycolmap's SIFT
 pipeline (exhaustive matching, incremental mapping, its defaults); the table compares photos
 registered (in the model kept: ours after its second pass, SIFT's largest), the models the
-mapper made, points and reprojection error (``pipelines/bench_subsets.py``; the CI test
+mapper made, points and reprojection error, and for a simulated survey (``truth.json`` beside
+its image folder) the pose errors against the truth (``pipelines/bench_subsets.py``; the CI test
 ``tests/test_subsets.py`` runs sizes 4 and 8 on 640 px copies).
 """
 
@@ -22,6 +23,7 @@ import pycolmap
 from ...features.images import list_images
 from ...sfm import exif, reconstruct
 from ...sfm.database import set_colmap_verbosity
+from ...sim.truth import TRUTH_FILE, Truth, pose_errors
 
 
 def neighbours(image_dir: Path, n: int) -> list[str]:
@@ -59,16 +61,23 @@ def copy_photos(src: Path, names: Sequence[str], dst: Path, side: int | None = N
     return dst
 
 
-def _model_row(models: dict[int, pycolmap.Reconstruction]) -> dict[str, Any]:
-    recs = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
+def _model_row(models: Sequence[pycolmap.Reconstruction], truth: Truth | None = None
+               ) -> dict[str, Any]:
+    recs = sorted(models, key=lambda m: m.num_reg_images(), reverse=True)
     best = recs[0] if recs else None
-    return {"registered": best.num_reg_images() if best else 0,
-            "models": len(recs),
-            "points": best.num_points3D() if best else 0,
-            "error_px": round(best.compute_mean_reprojection_error(), 3) if best else None}
+    row = {"registered": best.num_reg_images() if best else 0,
+           "models": len(recs),
+           "points": best.num_points3D() if best else 0,
+           "error_px": round(best.compute_mean_reprojection_error(), 3) if best else None}
+    if truth is not None and best is not None:
+        e = pose_errors(best, truth)
+        if "position_m" in e:
+            row["position_median_m"] = round(e["position_m"]["median"], 3)
+            row["rotation_median_deg"] = round(e["rotation_deg"]["median"], 3)
+    return row
 
 
-def pycolmap_sift(images: Path, work: Path) -> dict[str, Any]:
+def pycolmap_sift(images: Path, work: Path, truth: Truth | None = None) -> dict[str, Any]:
     """pycolmap's own pipeline (SIFT on CPU, exhaustive, incremental mapping): its largest
     model's photos, points and error, and how many models it made."""
     set_colmap_verbosity(False)
@@ -78,23 +87,22 @@ def pycolmap_sift(images: Path, work: Path) -> dict[str, Any]:
     pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.PER_FOLDER,
                               device=pycolmap.Device.cpu)
     pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-    return _model_row(pycolmap.incremental_mapping(db, images, work / "sparse"))
+    return _model_row(list(pycolmap.incremental_mapping(db, images, work / "sparse").values()),
+                      truth)
 
 
-def ours(images: Path, output: Path, **settings: Any) -> dict[str, Any]:
+def ours(images: Path, output: Path, truth: Truth | None = None, **settings: Any
+         ) -> dict[str, Any]:
     """``reconstruct`` with ``settings``: its model's photos, points and error, the models
     mapping made (``sparse/models``) and the camera model it kept."""
     rec = reconstruct.run(images, output, **settings)
     report = json.loads((output / "report.json").read_text())
     models = output / "sparse" / "models"
-    n_models = sum(1 for d in models.iterdir() if d.is_dir()) if models.is_dir() else int(
-        rec is not None)
-    return {"registered": rec.num_reg_images() if rec is not None else 0,
-            "models": n_models,
-            "points": rec.num_points3D() if rec is not None else 0,
-            "error_px": (round(rec.compute_mean_reprojection_error(), 3)
-                         if rec is not None else None),
-            "camera_model": report.get("camera_model", {}).get("kept")}
+    row = _model_row([rec] if rec is not None else [], truth)
+    if models.is_dir():
+        row["models"] = sum(1 for d in models.iterdir() if d.is_dir())
+    row["camera_model"] = report.get("camera_model", {}).get("kept")
+    return row
 
 
 def run_subset(image_dir: Path, n: int, work: Path, side: int | None = None,
@@ -102,9 +110,11 @@ def run_subset(image_dir: Path, n: int, work: Path, side: int | None = None,
     """One survey and size: ours and pycolmap SIFT on the same ``n`` neighbouring photos."""
     names = neighbours(image_dir, n)
     images = copy_photos(image_dir, names, work / "images", side)
+    truth_file = Path(image_dir).parent / TRUTH_FILE
+    truth = Truth.load(truth_file) if truth_file.is_file() else None
     return {"n": len(names), "photos": names,
-            "ours": ours(images, work / "ours", **settings),
-            "sift": pycolmap_sift(images, work / "colmap")}
+            "ours": ours(images, work / "ours", truth, **settings),
+            "sift": pycolmap_sift(images, work / "colmap", truth)}
 
 
 def markdown(rows: Sequence[dict[str, Any]]) -> str:
@@ -113,10 +123,17 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
              "models mapped | ours: points, error (px) | SIFT: points, error (px) | "
              "camera model kept |",
              "|---|---|---|---|---|---|---|"]
+    truth = any("position_median_m" in r[k] for r in rows for k in ("ours", "sift"))
+    if truth:
+        lines[0] += " pose error vs truth, median m / deg: ours; SIFT |"
+        lines[1] += "---|"
+    pose = lambda d: (f"{d['position_median_m']:.3f} / {d['rotation_median_deg']:.3f}"  # noqa: E731
+                      if "position_median_m" in d else "-")
     for r in rows:
         o, s = r["ours"], r["sift"]
         err = lambda d: f"{d['error_px']:.3f}" if d["error_px"] is not None else "-"  # noqa: E731
         lines.append(f"| {r['survey']} | {r['n']} | {o['registered']} / {o['models']} | "
                      f"{s['registered']} / {s['models']} | {o['points']:,}, {err(o)} | "
-                     f"{s['points']:,}, {err(s)} | {o.get('camera_model') or '-'} |")
+                     f"{s['points']:,}, {err(s)} | {o.get('camera_model') or '-'} |"
+                     + (f" {pose(o)}; {pose(s)} |" if truth else ""))
     return "\n".join(lines)
