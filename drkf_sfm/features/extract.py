@@ -92,7 +92,7 @@ def main(conf: str | dict, image_dir: Path, export_path: Path, image_list: list[
     if resize_max not in ("default", None) and resize_max < 0:
         raise UserError(f"--resize-max must be positive (or 0 for no resizing), not {resize_max}")
     if not image_dir.is_dir():
-        raise UserError(f"image folder {image_dir} does not exist" if not image_dir.exists()
+        raise UserError(f"the image folder {image_dir} does not exist" if not image_dir.exists()
                         else f"{image_dir} is not a folder")
     names = list_images(image_dir) if image_list is None else [Path(n).as_posix() for n in image_list]
     if not names:

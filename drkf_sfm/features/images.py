@@ -45,7 +45,7 @@ def list_images(image_dir: Path) -> list[str]:
     """
     image_dir = Path(image_dir)
     if not image_dir.is_dir():
-        raise UserError(f"image folder {image_dir} does not exist" if not image_dir.exists()
+        raise UserError(f"the image folder {image_dir} does not exist" if not image_dir.exists()
                         else f"{image_dir} is not a folder")
     names = []
     for p in image_dir.rglob("*"):
