@@ -42,3 +42,15 @@ def test_neighbours_memory_is_linear():
     tracemalloc.stop()
     assert 20 * n // 2 <= len(pairs) <= 20 * n
     assert peak < 150e6, peak
+
+
+def test_stage_peak_memory_is_the_stage_process_own(tmp_path):
+    """The benchmark process's own peak (here a 600 MB buffer) must not show up as the
+    stage's: a vfork + exec child inherits it in wait4's ru_maxrss."""
+    from drkf_sfm.sim.scale import run_stage
+
+    buffer = np.ones(600 * 2**20 // 8)
+    run = run_stage("help", 1, ["--help"], tmp_path / "bench.log")
+    del buffer
+    assert run.ok and 20 < run.peak_rss_mb < 500, run
+    assert "usage: drkf-sfm" in (tmp_path / "bench.log").read_text()

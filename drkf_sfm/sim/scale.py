@@ -1,6 +1,6 @@
 """Scale benchmark library: simulated surveys of growing size through every stage, timed.
 
-Each stage runs as its own ``drkf-sfm`` sub-process, so its peak RSS is its own (``wait4``)
+Each stage runs as its own ``drkf-sfm`` sub-process, which reports its own peak RSS (VmHWM),
 and a crash in one size does not end the benchmark. Wall and CPU time are both recorded: on a
 shared machine wall time measures the neighbours too, CPU time (user + system) the work.
 Growth exponents are least-squares slopes of log(time) against log(photos).
@@ -8,6 +8,7 @@ Growth exponents are least-squares slopes of log(time) against log(photos).
 
 from __future__ import annotations
 
+import filecmp
 import json
 import logging
 import os
@@ -40,19 +41,37 @@ class StageRun:
     extra: dict = field(default_factory=dict)
 
 
+# The stage process writes its own high-water mark (VmHWM) at exit. wait4's ru_maxrss cannot be
+# used: a child started by vfork + exec inherits the benchmark process's peak as its own.
+_PROBE = ("import atexit, sys\n"
+          "out = sys.argv.pop(1)\n"
+          "def hwm():\n"
+          "    kb = next(l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM'))\n"
+          "    open(out, 'w').write(kb)\n"
+          "atexit.register(hwm)\n"
+          "from drkf_sfm.cli import main\n"
+          "sys.exit(main(sys.argv[1:]))\n")
+
+
 def run_stage(stage: str, photos: int, argv: list[str], log: Path) -> StageRun:
-    """Run ``python -m drkf_sfm.cli ARGV`` and measure it (wall, CPU, peak RSS)."""
+    """Run ``drkf-sfm ARGV`` in a sub-process and measure it: wall time, CPU time (its own and
+    its waited-for children's) and the peak RSS of the stage process itself (an executor's
+    workers are processes of their own and not included)."""
+    hwm = log.with_name(f".{stage.replace('[', '_').replace(']', '')}.hwm")
+    hwm.unlink(missing_ok=True)
     t0 = time.perf_counter()
     with open(log, "ab") as f:
         f.write(f"\n$ drkf-sfm {' '.join(argv)}\n".encode())
         f.flush()
-        proc = subprocess.Popen([sys.executable, "-m", "drkf_sfm.cli", *argv], stdout=f,
+        proc = subprocess.Popen([sys.executable, "-c", _PROBE, str(hwm), *argv], stdout=f,
                                 stderr=subprocess.STDOUT)
         _, status, usage = os.wait4(proc.pid, 0)
     proc.returncode = os.waitstatus_to_exitcode(status)
     wall = time.perf_counter() - t0
+    peak = int(hwm.read_text()) / 1024 if hwm.is_file() else float("nan")
+    hwm.unlink(missing_ok=True)
     run = StageRun(stage, photos, round(wall, 2), round(usage.ru_utime + usage.ru_stime, 2),
-                   round(usage.ru_maxrss / 1024, 1), proc.returncode == 0)
+                   round(peak, 1), proc.returncode == 0)
     logger.info("[%s] %d photos: %.1f s wall, %.1f s CPU, %.0f MB peak%s", stage, photos,
                 run.wall_s, run.cpu_s, run.peak_rss_mb, "" if run.ok else " (FAILED)")
     return run
@@ -84,9 +103,9 @@ def bench_size(n: int, root: Path, mappers: list[str], executor: str | None,
                 ("match", ["match", "--features", str(feats), "--pairs", str(pairs), "-o",
                            str(base / "matches_x.h5"), "--device", "cpu", "--overwrite"])):
             r = run_stage(f"{stage}[{executor}]", n, argv + ["--executor", executor], log)
-            same = stage == "extract" and (base / "features_x.h5").read_bytes() == feats.read_bytes() \
-                or stage == "match" and (base / "matches_x.h5").read_bytes() == matches.read_bytes()
-            r.extra["byte_identical"] = bool(same)
+            ours, local = ((base / "features_x.h5", feats) if stage == "extract"
+                           else (base / "matches_x.h5", matches))
+            r.extra["byte_identical"] = filecmp.cmp(ours, local, shallow=False)
             runs.append(r)
     if not mappers:
         return runs
