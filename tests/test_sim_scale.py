@@ -54,3 +54,17 @@ def test_stage_peak_memory_is_the_stage_process_own(tmp_path):
     del buffer
     assert run.ok and 20 < run.peak_rss_mb < 500, run
     assert "usage: drkf-sfm" in (tmp_path / "bench.log").read_text()
+
+
+def test_runs_of_several_results_files_share_one_fit(tmp_path):
+    from drkf_sfm.errors import UserError
+    from drkf_sfm.sim.scale import StageRun, exponents, read_runs, write_results
+
+    for n in (100, 1000):  # time proportional to n^1.5 in two separate files
+        write_results(tmp_path / f"{n}.json", [StageRun("match", n, n ** 1.5, n ** 1.5, 1.0, True)],
+                      {})
+    runs = read_runs(tmp_path / "100.json") + read_runs(tmp_path / "1000.json")
+    assert exponents(runs)["match"] == {"wall_s": 1.5, "cpu_s": 1.5}
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(UserError, match="not a scale benchmark"):
+        read_runs(tmp_path / "bad.json")

@@ -165,6 +165,16 @@ def write_results(path: Path, runs: list[StageRun], meta: dict[str, Any]) -> Non
     logger.info("results -> %s", path)
 
 
+def read_runs(path: Path) -> list[StageRun]:
+    """The runs of an earlier ``results.json``, so sizes measured apart share one table and fit."""
+    from ..errors import UserError
+
+    try:
+        return [StageRun(**r) for r in json.loads(Path(path).read_text())["runs"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UserError(f"{path} is not a scale benchmark's results.json ({e})") from None
+
+
 def summary(runs: list[StageRun]) -> str:
     return table(runs) + "\n\ngrowth exponents (log time vs log photos):\n" + json.dumps(
         exponents(runs), indent=1)
