@@ -49,7 +49,8 @@ def main() -> None:
                                  args.executor, camera_model=args.camera_model)
         scale.write_results(args.output / "results.json", runs,
                             {"commit": commit, "sizes": args.sizes,
-                                             "camera_model": args.camera_model})
+                             "camera_model": args.camera_model,
+                             "include": [str(path) for path in args.include]})
     print(scale.summary(runs))
 
 

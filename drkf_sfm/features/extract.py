@@ -21,7 +21,7 @@ from . import confs as named_confs
 from . import h5io
 from .confs import identity
 from .extractors import check_extractor, conf_version, get_extractor
-from .images import ImageReadError, list_images, read_image_reduced
+from .images import ImageReadError, check_image_dir, list_images, read_image_reduced
 
 logger = logging.getLogger(__name__)
 
@@ -91,9 +91,7 @@ def main(conf: str | dict, image_dir: Path, export_path: Path, image_list: list[
         raise UserError(f"--max-keypoints must be at least 1, not {max_keypoints}")
     if resize_max not in ("default", None) and resize_max < 0:
         raise UserError(f"--resize-max must be positive (or 0 for no resizing), not {resize_max}")
-    if not image_dir.is_dir():
-        raise UserError(f"the image folder {image_dir} does not exist" if not image_dir.exists()
-                        else f"{image_dir} is not a folder")
+    check_image_dir(image_dir)  # also when image_list names the photos
     names = list_images(image_dir) if image_list is None else [Path(n).as_posix() for n in image_list]
     if not names:
         raise UserError(f"no images (jpg, jpeg, png, tif, tiff) in {image_dir}")

@@ -38,15 +38,21 @@ class ImageReadError(UserError):
         self.path, self.reason = path, reason
 
 
+def check_image_dir(image_dir: str | Path) -> Path:
+    """``image_dir`` as a Path; ``UserError`` if it is missing or not a folder."""
+    image_dir = Path(image_dir)
+    if not image_dir.is_dir():
+        raise UserError(f"the image folder {image_dir} does not exist" if not image_dir.exists()
+                        else f"{image_dir} is not a folder")
+    return image_dir
+
+
 def list_images(image_dir: Path) -> list[str]:
     """Image files under ``image_dir`` (recursive) as sorted relative POSIX paths.
 
     Extensions jpg/jpeg/png/tif/tiff in any case; hidden files and folders are skipped.
     """
-    image_dir = Path(image_dir)
-    if not image_dir.is_dir():
-        raise UserError(f"the image folder {image_dir} does not exist" if not image_dir.exists()
-                        else f"{image_dir} is not a folder")
+    image_dir = check_image_dir(image_dir)
     names = []
     for p in image_dir.rglob("*"):
         rel = p.relative_to(image_dir)

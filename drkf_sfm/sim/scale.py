@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import UserError
 from .simulate import SimConf, simulate
 from .truth import pose_errors
 
@@ -167,8 +168,6 @@ def write_results(path: Path, runs: list[StageRun], meta: dict[str, Any]) -> Non
 
 def read_runs(path: Path) -> list[StageRun]:
     """The runs of an earlier ``results.json``, so sizes measured apart share one table and fit."""
-    from ..errors import UserError
-
     try:
         return [StageRun(**r) for r in json.loads(Path(path).read_text())["runs"]]
     except (OSError, ValueError, KeyError, TypeError) as e:
