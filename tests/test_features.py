@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 from pathlib import Path
 
 import cv2
@@ -332,6 +333,30 @@ def test_extract_with_a_network(image_dir, tmp_path, monkeypatch):
     assert r["descriptors"].shape == (128, 64) and list(r["image_size"]) == [320, 240]
     assert r["keypoints"][:, 0].max() > 96  # mapped back to 320 px wide
     assert h5io.read_conf(out)["model"]["name"] == "drkf"
+
+
+@needs_data
+def test_network_extraction_in_parallel_is_the_same_bytes_as_one_image_at_a_time(
+        image_dir, tmp_path, monkeypatch):
+    """The shipped network, one image per worker thread on one PyTorch thread each: the same
+    file for 1 and 3 workers; SIFT (an OpenCV object, not promised thread-safe) stays on the
+    calling thread."""
+    kw = dict(resize_max=240, max_keypoints=256, device="cpu")
+    one = extract.main("drkf", image_dir, tmp_path / "one.h5", workers=1, **kw)
+    threads = []
+    real = extract.compute_one
+    monkeypatch.setattr(extract, "compute_one", lambda *a: threads.append(
+        (threading.current_thread().name, torch.get_num_threads())) or real(*a))
+    three = extract.main("drkf", image_dir, tmp_path / "three.h5", workers=3, **kw)
+    assert len(threads) == 3
+    assert all(name.startswith("drkf-worker") and n == 1 for name, n in threads)
+    with h5py.File(one) as a, h5py.File(three) as b:
+        for name in h5io.list_names(a):
+            for key in ("keypoints", "scores", "descriptors"):
+                assert a[name][key][()].tobytes() == b[name][key][()].tobytes(), (name, key)
+    threads.clear()
+    extract.main("sift", image_dir, tmp_path / "sift.h5", workers=3, **kw)
+    assert [name for name, _ in threads] == ["MainThread"] * 3
 
 
 # ---------------------------------------------------------------- CLI

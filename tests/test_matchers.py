@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from types import MappingProxyType
@@ -25,7 +26,8 @@ from drkf_sfm.features import extract, h5io
 from drkf_sfm.features.images import read_image
 from drkf_sfm.matching import confs, match, matchers, pairs
 from drkf_sfm.matching.matchers import BaseMatcher
-from drkf_sfm.matching.matchers.mutual_nn import mutual_nn
+from drkf_sfm.matching.matchers.mutual_nn import MutualNN, mutual_nn
+from drkf_sfm.executor import Executor, ThreadExecutor, local_executor
 
 from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
 from mutual_nn_reference import reference_mutual_nn  # noqa: E402
@@ -254,3 +256,49 @@ def test_sigkill_mid_match_then_resume_is_identical(tmp_path):
     match.main("mutual-nn-ratio", p, f, run, device="cpu")
     assert _datasets(run) == _datasets(tmp_path / "ref.h5")
     assert not list(tmp_path.glob("*.corrupt-*"))
+
+
+def test_parallel_pairs_write_the_same_bytes_on_one_torch_thread_each(tmp_path, monkeypatch):
+    f = tmp_path / "f.h5"
+    names = _synthetic_features(f, 7, 200)
+    p = pairs.write_pairs(pairs.exhaustive(names), tmp_path / "p.txt")    # 21 pairs
+    match.main("mutual-nn-ratio", p, f, tmp_path / "one.h5", device="cpu", workers=1)
+    seen = []
+    real = MutualNN.match
+
+    def spy(self, *a):
+        seen.append((threading.current_thread().name, torch.get_num_threads()))
+        time.sleep(0.01)    # long enough that the pool hands pairs to every thread
+        return real(self, *a)
+
+    monkeypatch.setattr(MutualNN, "match", spy)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        match.main("mutual-nn-ratio", p, f, tmp_path / "three.h5", device="cpu", workers=3)
+        assert torch.get_num_threads() == 2                   # restored after the stage
+    finally:
+        torch.set_num_threads(before)
+    assert len(seen) == 21 and {t for _, t in seen} == {1}    # one PyTorch thread per pair
+    assert len({name for name, _ in seen}) == 3 and all(n.startswith("drkf-worker") for n, _ in seen)
+    assert _datasets(tmp_path / "three.h5") == _datasets(tmp_path / "one.h5")
+    with pytest.raises(UserError, match="workers"):
+        match.main("mutual-nn-ratio", p, f, tmp_path / "zero.h5", device="cpu", workers=0)
+
+
+def test_a_matcher_that_is_not_thread_safe_runs_one_pair_at_a_time(plugins, tmp_path,
+                                                                     monkeypatch):
+    threads = []
+    real = TinyMatcher.match
+    monkeypatch.setattr(TinyMatcher, "match",
+                        lambda self, *a: threads.append(threading.current_thread()) or real(self, *a))
+    f = tmp_path / "f.h5"
+    names = _synthetic_features(f, 4, 30)
+    p = pairs.write_pairs(pairs.exhaustive(names), tmp_path / "p.txt")
+    match.main("tiny", p, f, tmp_path / "m.h5", device="cpu", workers=4)
+    assert len(threads) == 6 and set(threads) == {threading.main_thread()}
+    assert len(h5io.list_names(tmp_path / "m.h5")) == 6
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert type(local_executor(None, True, cuda)) is Executor      # a GPU: one pair at a time
+    with local_executor(3, True, cpu) as ex:
+        assert isinstance(ex, ThreadExecutor) and ex.workers == 3

@@ -3,9 +3,8 @@
 Workers compute shards (a few images, or a run of pairs) and send the arrays back; the stage's
 own process stays the only writer of features.h5 / matches.h5 and writes the results in the
 order a local run would, so the crash-safety and resume scheme of ``features.h5io`` is
-unchanged and the file is byte-identical to a local run (for extractors that compute the same
-bits on any process: OpenCV's are; torch on CPU can differ in the last bit across thread
-counts). A shard lost with a killed worker is recomputed by the engine (Dask reschedules the
+unchanged and the file is byte-identical to a local run (on the CPU both run PyTorch on one
+thread per item, the in-process default being ``ThreadExecutor``). A shard lost with a killed worker is recomputed by the engine (Dask reschedules the
 tasks of a dead worker, Ray retries them). A remote cluster must see the image folder and
 features.h5 under the same paths (a shared file system).
 
@@ -51,6 +50,64 @@ class Executor:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class ThreadExecutor(Executor):
+    """In-process, ``workers`` items at once, each on one PyTorch thread (the stages' default
+    on the CPU).
+
+    PyTorch's intra-op threads wait for each other at every operation, so one item on all
+    cores slows down several times over as soon as another process takes a core; independent
+    items on one thread each just share what is free, and on an idle machine they are as fast
+    or faster (docs/results.md, "Pipeline measurements"). PyTorch's thread count is set to 1
+    while the executor is open and restored on ``close``.
+    """
+
+    name = "local"
+
+    def __init__(self, workers: int):
+        import torch
+        from concurrent.futures import ThreadPoolExecutor
+
+        if workers < 1:
+            raise UserError(f"workers must be at least 1, not {workers}")
+        self.workers, self._torch = workers, torch
+        self._threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        self.pool = ThreadPoolExecutor(workers, thread_name_prefix="drkf-worker")
+
+    def submit(self, fn: Callable, *args: Any) -> Any:
+        return self.pool.submit(fn, *args)
+
+    def gather(self, handle: Any) -> Any:
+        return handle.result()
+
+    def close(self) -> None:
+        # an error or Ctrl-C: drop the queued items, let the running ones end
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        self._torch.set_num_threads(self._threads)
+
+
+def cpu_count() -> int:
+    """CPU cores this process may use."""
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def local_executor(workers: int | None, thread_safe: bool, device: Any) -> Executor:
+    """The in-process executor of a stage. On the CPU, a ``thread_safe`` component runs on
+    ``workers`` threads (default: one per core) of one PyTorch thread each, so its output
+    does not depend on the machine's core count; otherwise (a GPU, or a component that is not
+    thread-safe) one item at a time, as PyTorch is set up."""
+    if workers is not None and workers < 1:
+        raise UserError(f"workers must be at least 1, not {workers}")
+    if not thread_safe or getattr(device, "type", device) != "cpu":
+        return Executor()
+    return ThreadExecutor(cpu_count() if workers is None else workers)
 
 
 class DaskExecutor(Executor):

@@ -20,6 +20,17 @@ MATCH_SHARD = 64     # pairs per task (consecutive pairs share their first image
 _cache: dict[str, Any] = {}
 
 
+def _one_torch_thread(device: str) -> None:
+    """As the in-process ``ThreadExecutor``: one PyTorch thread per task on the CPU, so a
+    worker computes the bits a local run does (and workers do not oversubscribe the cores)."""
+    import torch
+
+    from ..features.extractors import resolve_device
+
+    if resolve_device(device).type == "cpu":
+        torch.set_num_threads(1)
+
+
 def _cached(kind: str, conf: Any, device: str, build) -> Any:
     key = kind + json.dumps(conf, sort_keys=True, default=str) + device
     if key not in _cache:
@@ -33,6 +44,7 @@ def extract_shard(names: list[str], model_conf: dict, image_dir: str, resize_max
     """[(name, (pred, size, uncertainty) or the reason it is skipped)] for ``names``."""
     from ..features.extract import _Lazy, compute_one
 
+    _one_torch_thread(device)
     extractor = _cached("extract", model_conf, device, lambda: _Lazy(model_conf, device))
     return [(n, compute_one(extractor, Path(image_dir), n, resize_max)) for n in names]
 
@@ -43,15 +55,16 @@ def match_shard(pairs: list[tuple[str, str]], conf: dict, feature_path: str,
     from ..features import h5io
     from ..features.extractors import resolve_device
     from ..matching import confs
-    from ..matching.match import _FeatureCache
+    from ..matching.match import _FeatureCache, _numpy
 
+    _one_torch_thread(device)
     _, matcher = _cached("match", conf, device, lambda: confs.resolve(conf))
     out = []
     with h5io.open_input(feature_path) as ff:
         cache = _FeatureCache(ff, matcher, resolve_device(device))
         for a, b in pairs:
             m0, s0 = matcher.match(cache.get(a), cache.get(b))
-            out.append((a, b, m0.cpu().numpy().astype(np.int32), s0.float().cpu().numpy()))
+            out.append((a, b, *_numpy(m0, s0)))
     return out
 
 

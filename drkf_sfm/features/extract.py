@@ -4,11 +4,15 @@ Images are resized (INTER_AREA) so the long side is at most ``resize_max`` befor
 extractor sees them; large JPEGs are already decoded at 1/2-1/8 size by libjpeg
 (``images.read_image_reduced``), which bounds memory for 12000x9000 frames. Keypoints are then
 mapped back to original pixels. The stage resumes: images already complete in the file are skipped.
+On the CPU a ``thread_safe`` extractor (the project's networks) runs one image per core, each
+on one PyTorch thread (``executor.ThreadExecutor`` says why); this process writes the results
+in the images' order, whatever the number of workers.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 from pathlib import Path
 
 import cv2
@@ -17,10 +21,12 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..errors import UserError
+from ..executor import local_executor, ordered
 from . import confs as named_confs
 from . import h5io
 from .confs import identity
-from .extractors import check_extractor, conf_version, get_extractor
+from .extractors import (check_extractor, conf_version, extractor_class, get_extractor,
+                         resolve_device)
 from .images import ImageReadError, check_image_dir, list_images, read_image_reduced
 
 logger = logging.getLogger(__name__)
@@ -77,7 +83,8 @@ def resolve_conf(conf: str | dict, max_keypoints: int | None = None,
 
 def main(conf: str | dict, image_dir: Path, export_path: Path, image_list: list[str] | None = None,
          resize_max: int | None | str = "default", max_keypoints: int | None = None,
-         device: str = "auto", overwrite: bool = False, executor=None) -> Path:
+         device: str = "auto", overwrite: bool = False, executor=None,
+         workers: int | None = None) -> Path:
     """Extract features ``conf`` (a name from ``confs``, a ``.pt`` path or a conf dict) for the
     images of ``image_dir`` into ``export_path`` (hloc: ``extract_features.main``).
 
@@ -85,6 +92,8 @@ def main(conf: str | dict, image_dir: Path, export_path: Path, image_list: list[
     ``image_dir`` (default: every image found). Unreadable or too small images are skipped with
     one warning each; returns ``export_path``. ``executor`` (``drkf_sfm.executor``): compute
     on a cluster's workers; this process still writes the file, in the same order.
+    ``workers``: images extracted at once in this process (default: one per core on the CPU
+    for a ``thread_safe`` extractor, else one).
     """
     image_dir, feature_path = Path(image_dir), Path(export_path)
     if max_keypoints is not None and max_keypoints < 1:
@@ -120,28 +129,37 @@ def main(conf: str | dict, image_dir: Path, export_path: Path, image_list: list[
                     if not _write_one(f, name, item):
                         skipped += 1
             else:
-                for name in tqdm(todo, desc=f"extract {cfg['output']}", unit="img"):
-                    if not _extract_one(extractor, f, image_dir, name, resize_max):
-                        skipped += 1
+                safe = extractor_class(cfg["model"]).thread_safe
+                with local_executor(workers, safe, resolve_device(device)) as ex:
+                    results = ordered(ex, _compute_shard, ([n] for n in todo), extractor,
+                                      image_dir, resize_max)
+                    for name, item in tqdm(results, total=len(todo), unit="img",
+                                           desc=f"extract {cfg['output']}"):
+                        if not _write_one(f, name, item):
+                            skipped += 1
         if skipped:
             logger.warning(f"warning: skipped {skipped} of {len(todo)} images (see above)")
     return feature_path
 
 
 class _Lazy:
-    """The extractor, built on first use."""
+    """The extractor, built on first use (once, whichever worker thread comes first)."""
 
     def __init__(self, model_conf: dict, device: str):
         self.args, self.extractor = (model_conf, None, device), None
+        self.lock = threading.Lock()
 
     def __call__(self, gray: np.ndarray) -> dict:
         if self.extractor is None:
-            self.extractor = get_extractor(*self.args)
+            with self.lock:
+                if self.extractor is None:
+                    self.extractor = get_extractor(*self.args)
         return self.extractor(gray)
 
 
-def _extract_one(extractor, f, image_dir: Path, name: str, resize_max: int | None) -> bool:
-    return _write_one(f, name, compute_one(extractor, image_dir, name, resize_max))
+def _compute_shard(names: list[str], extractor, image_dir: Path, resize_max: int | None
+                   ) -> list[tuple[str, tuple | str]]:
+    return [(n, compute_one(extractor, image_dir, n, resize_max)) for n in names]
 
 
 def _write_one(f, name: str, item: tuple | str) -> bool:

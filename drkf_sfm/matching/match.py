@@ -6,6 +6,10 @@ neighbours with optional ratio test and distance cap). The stage resumes: pairs 
 done-marked group per pair). Each image's features are read and prepared once: pairs are
 taken image by image, and an LRU cache keeps the images that later pairs revisit.
 
+On the CPU, pairs are matched in parallel, one pair per core on one PyTorch thread each
+(``executor.ThreadExecutor`` says why). Results are written by this thread in the pairs'
+order, so the file is the same byte for byte whatever the number of workers.
+
 Python API, as hloc's ``match_features.main``::
 
     from drkf_sfm.matching import match
@@ -28,6 +32,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..errors import UserError
+from ..executor import local_executor, ordered
 from ..features import h5io
 from ..features.extractors import resolve_device
 from . import confs
@@ -42,13 +47,15 @@ CACHE_IMAGES = 64  # prepared feature sets kept in memory; pairs lists revisit i
 
 def main(conf: str | Mapping[str, Any] | None, pairs: str | Path, features: str | Path,
          matches: str | Path | None = None, *, device: str = "auto", overwrite: bool = False,
-         executor: Any = None, **legacy: Any) -> Path:
+         executor: Any = None, workers: int | None = None, **legacy: Any) -> Path:
     """Match every pair of ``pairs`` with the matcher of ``conf`` into ``matches``; returns it.
 
     ``conf`` is a conf name (``confs.conf_names()``), a conf dict (``{"model": {"name": ...,
     **settings}}``) or None (the default). Pairs whose images have no features (skipped at
     extraction) are left out with a warning. ``executor`` (``drkf_sfm.executor``): match on
     a cluster's workers; this process still writes the file, in the same order.
+    ``workers``: pairs matched at once in this process (default: one per core on the CPU, one
+    on a GPU, one for a matcher that is not ``thread_safe``).
     """
     if isinstance(conf, os.PathLike):  # the old signature: main(features, pairs, matches, ratio=...)
         warnings.warn("match.main(features, pairs, matches, ...) is deprecated; call "
@@ -82,12 +89,23 @@ def main(conf: str | Mapping[str, Any] | None, pairs: str | Path, features: str 
                     h5io.write_matches(mf, a, b, m0, s0)
             return match_path
         cache = _FeatureCache(ff, matcher, dev)
-        with logging_redirect_tqdm():
-            for a, b in tqdm(todo, desc=f"match {matcher.name}", unit="pair"):
-                m0, s0 = matcher.match(cache.get(a), cache.get(b))
-                h5io.write_matches(mf, a, b, m0.cpu().numpy().astype(np.int32),
-                                   s0.float().cpu().numpy())
+        jobs = ([(a, b, cache.get(a), cache.get(b))] for a, b in todo)  # read here, in order
+        with logging_redirect_tqdm(), local_executor(workers, matcher.thread_safe, dev) as ex, \
+                tqdm(total=len(todo), desc=f"match {matcher.name}", unit="pair") as bar:
+            for a, b, m0, s0 in ordered(ex, _match_shard, jobs, matcher):
+                h5io.write_matches(mf, a, b, m0, s0)
+                bar.update(1)
     return match_path
+
+
+def _match_shard(jobs: list[tuple[str, str, Features, Features]], matcher: BaseMatcher
+                 ) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
+    return [(a, b, *_numpy(*matcher.match(f0, f1))) for a, b, f0, f1 in jobs]
+
+
+def _numpy(m0: torch.Tensor, s0: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """matches.h5's dtypes: matches0 int32, matching_scores0 float32."""
+    return m0.cpu().numpy().astype(np.int32), s0.float().cpu().numpy()
 
 
 def _todo(pair_list: list[tuple[str, str]], have: set[str], mf) -> tuple[list, int]:

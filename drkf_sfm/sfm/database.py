@@ -9,7 +9,6 @@ verified by pycolmap, and each image with GPS gets a position prior in the local
 from __future__ import annotations
 
 import logging
-import os
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -21,6 +20,7 @@ import pycolmap
 from tqdm import tqdm
 
 from ..errors import UserError
+from ..executor import cpu_count
 from ..features import h5io
 from ..matching.pairs import read_pairs
 from . import exif, georef
@@ -260,14 +260,6 @@ def two_view_options(random_seed: int = 0, **ransac: float) -> pycolmap.TwoViewG
             raise UserError(f"unknown RANSAC option {key!r}")
         setattr(tvg.ransac, key, type(getattr(tvg.ransac, key))(value))
     return tvg
-
-
-def cpu_count() -> int:
-    """CPU cores this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def verify(database_path: str | Path, num_threads: int | None = None, random_seed: int = 0,

@@ -108,6 +108,11 @@ def get_extractor(conf: str | Mapping[str, Any], max_keypoints: int | None = Non
     return cls(settings, device=device)
 
 
+def extractor_class(conf: str | Mapping[str, Any]) -> type[Extractor]:
+    """The class that ``get_extractor`` would build for ``conf`` (nothing is built)."""
+    return _resolve(conf)[0]
+
+
 def check_extractor(conf: str | Mapping[str, Any]) -> None:
     """Raise the ``UserError`` that ``get_extractor`` would, without building anything heavy:
     unknown name, missing weights file, weights/package not installed."""

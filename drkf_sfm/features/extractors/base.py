@@ -61,13 +61,17 @@ class Extractor:
 
     Subclasses set ``default_conf`` (every setting, so a conf can set any of them),
     ``requires`` (optional packages) and implement ``_extract``; ``version(conf)`` says what
-    decides the output besides the conf (a weights digest or a library version).
+    decides the output besides the conf (a weights digest or a library version). Set
+    ``thread_safe`` when one instance may extract in several threads at once (a torch
+    network in eval mode does; OpenCV and COLMAP detector objects are not promised to): the
+    stage then runs one image per core on the CPU.
     """
 
     name: str = ""
     descriptor_dim: int = 0
     default_conf: ClassVar[dict[str, Any]] = {"max_keypoints": 4096}
     requires: ClassVar[tuple[str, ...]] = ()
+    thread_safe: ClassVar[bool] = False
 
     def __init__(self, conf: dict[str, Any] | None = None, device: str = "auto", **overrides):
         conf = {**self.default_conf, **(conf or {}), **overrides}

@@ -37,6 +37,7 @@ class ModelExtractor(Extractor):
 
     default_conf = {"max_keypoints": 4096, "upsample": 1.0, "nms_radius": 2, "border": 4,
                     "threshold": 0.0, "subpixel": True}
+    thread_safe = True  # forward passes under no_grad share only read-only weights
 
     def __init__(self, model: torch.nn.Module, name: str, max_keypoints: int = 4096,
                  device: str = "auto", weights: str | Path | None = None, upsample: float = 1.0,

@@ -27,10 +27,14 @@ class BaseMatcher:
     Subclasses set ``default_conf`` and ``required_inputs`` (datasets of features.h5 the stage
     loads, as tensors on the device: ``descriptors`` (N, D), ``keypoints`` (N, 2), ``scores``
     (N), ``image_size`` (2,)) and implement ``match``; ``check_conf`` validates settings.
+    Set ``thread_safe`` when ``match`` keeps no state between calls (or only per thread).
     """
 
     default_conf: ClassVar[Mapping[str, Any]] = MappingProxyType({})
     required_inputs: ClassVar[tuple[str, ...]] = ("descriptors",)
+    # True if ``match`` may run in several threads at once (no shared mutable state): the
+    # stage then matches one pair per core on the CPU.
+    thread_safe: ClassVar[bool] = False
 
     def __init__(self, conf: Mapping[str, Any] | None = None, name: str | None = None):
         conf = dict(conf or {})

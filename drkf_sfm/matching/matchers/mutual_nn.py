@@ -14,6 +14,7 @@ near a tie (a few per pair, if any) get their exact D entries computed the origi
 from __future__ import annotations
 
 import math
+import threading
 from types import MappingProxyType
 
 import torch
@@ -31,6 +32,7 @@ class MutualNN(BaseMatcher):
     ``max_distance``: keep only d1 <= max_distance (unit descriptors: 0..2)."""
 
     default_conf = MappingProxyType({"ratio": None, "max_distance": None})
+    thread_safe = True  # the product buffer is per thread
 
     def check_conf(self) -> None:
         ratio, dist = self.conf["ratio"], self.conf["max_distance"]
@@ -48,8 +50,9 @@ class MutualNN(BaseMatcher):
         return {**features, "descriptors": d, "sq": (d * d).sum(1)}
 
     def match(self, data0: Features, data1: Features) -> tuple[torch.Tensor, torch.Tensor]:
-        # one product buffer per matcher, reused pair after pair (not thread-safe)
-        workspace = self.__dict__.setdefault("_workspace", [])
+        # one product buffer per matcher and thread, reused pair after pair
+        local = self.__dict__.setdefault("_local", threading.local())
+        workspace = local.__dict__.setdefault("workspace", [])
         return mutual_nn(data0["descriptors"], data1["descriptors"], self.conf["ratio"],
                          self.conf["max_distance"], sq0=data0.get("sq"), sq1=data1.get("sq"),
                          workspace=workspace)
