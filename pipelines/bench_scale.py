@@ -2,6 +2,7 @@
 
     python pipelines/bench_scale.py --output runs/scale
     python pipelines/bench_scale.py --sizes 25 50 100 --map-max 100 --executor dask
+    python pipelines/bench_scale.py --output runs/scale --sizes 10000 --stages match   # again, features kept
     python pipelines/bench_scale.py --sizes --include runs/scale/results.json \
         runs/scale10k/results.json                 # one table and fit over earlier runs
 
@@ -34,6 +35,8 @@ def main() -> None:
                    help="camera model of the database (PINHOLE: the simulator's own)")
     p.add_argument("--executor", choices=("dask", "ray"), default=None,
                    help="also run extract and match on this engine's local cluster")
+    p.add_argument("--stages", nargs="+", choices=scale.STAGES, default=list(scale.STAGES),
+                   help="stages to time (the others' files must be there from an earlier run)")
     p.add_argument("--include", type=Path, nargs="+", default=[], metavar="RESULTS_JSON",
                    help="earlier results.json files whose runs join this table and the fit")
     args = p.parse_args()
@@ -45,11 +48,15 @@ def main() -> None:
     except UserError as e:
         p.error(str(e))
     for n in args.sizes:
-        runs += scale.bench_size(n, args.output, args.mappers if n <= args.map_max else [],
-                                 args.executor, camera_model=args.camera_model)
+        try:
+            runs += scale.bench_size(n, args.output, args.mappers if n <= args.map_max else [],
+                                     args.executor, camera_model=args.camera_model,
+                                     stages=tuple(args.stages))
+        except UserError as e:
+            p.error(str(e))
         scale.write_results(args.output / "results.json", runs,
                             {"commit": commit, "sizes": args.sizes,
-                             "camera_model": args.camera_model,
+                             "camera_model": args.camera_model, "stages": args.stages,
                              "include": [str(path) for path in args.include]})
     print(scale.summary(runs))
 

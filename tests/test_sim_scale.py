@@ -68,3 +68,20 @@ def test_runs_of_several_results_files_share_one_fit(tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(UserError, match="not a scale benchmark"):
         read_runs(tmp_path / "bad.json")
+
+
+def test_stages_left_out_need_their_files_from_an_earlier_run(tmp_path, monkeypatch):
+    from drkf_sfm.errors import UserError
+    from drkf_sfm.sim import scale
+
+    timed = []
+    monkeypatch.setattr(scale, "simulate", lambda conf, base: {})
+    monkeypatch.setattr(scale, "run_stage", lambda stage, n, argv, log: timed.append(stage) or
+                        scale.StageRun(stage, n, 1.0, 1.0, 1.0, True))
+    with pytest.raises(UserError, match="extract is not run .* not in"):
+        scale.bench_size(10, tmp_path, [], None, stages=("match",))
+    base = tmp_path / "survey_10"
+    for name in ("features.h5", "pairs.txt"):
+        (base / name).write_text("")
+    runs = scale.bench_size(10, tmp_path, [], None, stages=("match",))
+    assert timed == ["match"] and [r.stage for r in runs] == ["simulate", "match"]

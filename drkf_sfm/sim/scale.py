@@ -78,10 +78,15 @@ def run_stage(stage: str, photos: int, argv: list[str], log: Path) -> StageRun:
     return run
 
 
+STAGES = ("extract", "pairs", "match")
+
+
 def bench_size(n: int, root: Path, mappers: list[str], executor: str | None,
-               seed: int = 0, camera_model: str = "PINHOLE") -> list[StageRun]:
+               seed: int = 0, camera_model: str = "PINHOLE",
+               stages: tuple[str, ...] = STAGES) -> list[StageRun]:
     """Every stage on a simulated survey of ``n`` photos at 640x480 under ``root/n``; the
-    database's cameras are ``camera_model`` (default the simulator's own, PINHOLE)."""
+    database's cameras are ``camera_model`` (default the simulator's own, PINHOLE).
+    ``stages``: those of ``STAGES`` to time; the others' files must be there from a run before."""
     base = root / f"survey_{n}"
     base.mkdir(parents=True, exist_ok=True)
     log = base / "bench.log"
@@ -91,12 +96,16 @@ def bench_size(n: int, root: Path, mappers: list[str], executor: str | None,
     runs = [StageRun("simulate", n, round(time.perf_counter() - t0, 2),
                      round(time.process_time() - c0, 2), float("nan"), True)]
     feats, pairs, matches = base / "features.h5", base / "pairs.txt", base / "matches.h5"
-    runs.append(run_stage("extract", n, ["extract", str(images), "-o", str(feats), "--overwrite",
-                                         *FEATURE_ARGS], log))
-    runs.append(run_stage("pairs", n, ["pairs", str(images), "-o", str(pairs),
-                                       "--num-neighbors", "10"], log))
-    runs.append(run_stage("match", n, ["match", "--features", str(feats), "--pairs", str(pairs),
-                                       "-o", str(matches), "--device", "cpu", "--overwrite"], log))
+    argv = {"extract": ["extract", str(images), "-o", str(feats), "--overwrite", *FEATURE_ARGS],
+            "pairs": ["pairs", str(images), "-o", str(pairs), "--num-neighbors", "10"],
+            "match": ["match", "--features", str(feats), "--pairs", str(pairs), "-o",
+                      str(matches), "--device", "cpu", "--overwrite"]}
+    for stage in STAGES:
+        if stage in stages:
+            runs.append(run_stage(stage, n, argv[stage], log))
+        elif not {"extract": feats, "pairs": pairs, "match": matches}[stage].is_file():
+            raise UserError(f"{stage} is not run (--stages) and its output for {n} photos is "
+                            f"not in {base}")
     if executor:
         for stage, argv in (
                 ("extract", ["extract", str(images), "-o", str(base / "features_x.h5"),
