@@ -79,8 +79,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "map", help="COLMAP database -> model, geo-registration and report",
-        description="Incremental mapping of a database made by 'import', then "
-                    "geo-registration to EXIF GPS and report.json / overview.png.")
+        description="Mapping (incremental, global or hierarchical) of a database made by "
+                    "'import', then geo-registration to EXIF GPS, report.json and the survey "
+                    "outputs.")
     p.add_argument("images", type=Path, help="folder of photos")
     p.add_argument("--database", type=Path, required=True)
     p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
