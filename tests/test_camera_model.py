@@ -50,6 +50,15 @@ def test_refine_a_real_model(caliterra_recon):
         assert errs["OPENCV"] <= errs["SIMPLE_RADIAL"]
         for cid, cam in kept.cameras.items():
             assert camera_model.insane(simple.cameras[cid], cam) is None
+    # The early stop (FUNCTION_TOLERANCE) ends where Ceres' own stopping rule does.
+    full = pycolmap.Reconstruction(simple)
+    for cid, cam in simple.cameras.items():
+        full.cameras[cid] = camera_model.convert(cam, "OPENCV")
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.print_summary = False
+    pycolmap.bundle_adjustment(full, opts)
+    tried = decision["reprojection_error_px"]["OPENCV"]
+    assert abs(full.compute_mean_reprojection_error() - tried) < 2e-3
 
 
 def test_too_few_photos_keep_simple_radial():

@@ -29,6 +29,11 @@ MAX_ASPECT = 0.01  # |fx / fy - 1|
 MAX_FOCAL_CHANGE = 0.05  # relative to the SIMPLE_RADIAL focal
 MAX_RADIAL = 0.5  # |k1|, |k2| of a survey lens at normalised image coordinates
 MAX_TANGENTIAL = 0.01  # |p1|, |p2|
+# Stop the refinement when an iteration lowers the cost by less than this fraction. Ceres'
+# default (0: run to the gradient tolerance or 100 iterations) gives the same error and lens
+# to 4 decimals in 3-4x the time (caliterra, seneca: docs/results.md "Scale"), and the time
+# grows with the survey: a 2,000-photo model was still refining after 17 minutes.
+FUNCTION_TOLERANCE = 1e-6
 
 
 def convert(cam: pycolmap.Camera, model: str) -> pycolmap.Camera:
@@ -83,6 +88,7 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL
         trial.cameras[cid] = convert(cam, model)
     opts = pycolmap.BundleAdjustmentOptions()
     opts.print_summary = False
+    opts.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE
     pycolmap.bundle_adjustment(trial, opts)
     after = trial.compute_mean_reprojection_error()
     decision.update(reprojection_error_px={MAPPING_MODEL: round(before, 4), model: round(after, 4)})
