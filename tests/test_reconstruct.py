@@ -179,6 +179,14 @@ def test_cli_empty_folder(tmp_path, capsys):
     assert "no images" in err
 
 
+def test_cli_unknown_matcher_fails_before_any_work(tmp_path, capsys):
+    images = _copy(SUBSET[:2], tmp_path / "images")
+    err = _cli_error(["reconstruct", str(images), "--output", str(tmp_path / "o"),
+                      "--matcher", "no-such-matcher"], capsys)
+    assert "no-such-matcher" in err
+    assert not (tmp_path / "o" / "features.h5").exists()
+
+
 def test_cli_unwritable_output(tmp_path, capsys):
     images = _copy(SUBSET[:1], tmp_path / "images")
     blocker = tmp_path / "a_file"

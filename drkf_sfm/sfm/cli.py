@@ -45,6 +45,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
     p.add_argument("--features", default=DEFAULT_FEATURES,
                    help="feature conf (default %(default)s; e.g. drkf-mofa, base, sift)")
+    p.add_argument("--matcher", default="mutual-nn", metavar="CONF",
+                   help="matcher conf (default %(default)s; mutual-nn-ratio: Lowe ratio 0.9, "
+                        "verification 2.5-4.4x faster but weaker photos on repetitive "
+                        "texture; see drkf-sfm match --help)")
     p.add_argument("--pairs", choices=("gps", "exhaustive", "sequential"), default="gps")
     p.add_argument("--num-neighbors", type=int, default=20)
     p.add_argument("--max-keypoints", type=int, default=4096)
@@ -103,7 +107,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
     from . import reconstruct
 
     conf = reconstruct.ReconstructConf(
-        features=args.features, pairs=args.pairs, num_neighbors=args.num_neighbors,
+        features=args.features, matcher=args.matcher, pairs=args.pairs,
+        num_neighbors=args.num_neighbors,
         max_keypoints=args.max_keypoints, resize_max=args.resize_max or None, device=args.device,
         use_priors=not args.no_priors, verbose=args.verbose, overwrite=args.overwrite,
         camera_mode=args.camera_mode, camera_model=args.camera_model,

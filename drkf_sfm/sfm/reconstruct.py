@@ -86,6 +86,9 @@ class ReconstructConf:
 
         if self.executor not in ENGINES:
             raise UserError(f"--executor must be one of {', '.join(ENGINES)}, not {self.executor!r}")
+        from ..matching import confs as match_confs
+
+        match_confs.resolve(self.matcher)  # an unknown matcher fails now, not after extraction
 
 
 def map_and_register(database_path: str | Path, image_dir: str | Path, output_dir: str | Path,
