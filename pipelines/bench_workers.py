@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -101,9 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         (stage, n, load, _, serial), (_, _, _, _, par) = rows[i], rows[i + 1]
         print(f"| {stage} | {n} | {load} | {serial['wall_s']:.1f} s ({serial['torch_threads']}) "
               f"| {par['wall_s']:.1f} s |")
-    for p in tmp.iterdir():
-        p.unlink()
-    tmp.rmdir()
+    shutil.rmtree(tmp, ignore_errors=True)
     return 0
 
 
