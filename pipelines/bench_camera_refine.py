@@ -6,7 +6,8 @@ model: time, reprojection error and lens per Ceres stopping rule.
 Each variant starts from the same model (``camera_model.refine``'s trial: every camera turned
 into OPENCV with f, cx, cy and k1 carried over) and runs ``pycolmap.bundle_adjustment`` with
 the solver settings named below (Ceres' ``solver_options``); the table gives wall time, the
-final reprojection error, and fx and k1 of the first camera. Nothing is written.
+final reprojection error, fx, fy and k1 of the first camera and what ``camera_model.insane``
+says of that lens (the check ``reconstruct`` applies before keeping it). Nothing is written.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import time
 import drkf_sfm  # noqa: F401  (before pycolmap: see drkf_sfm/_zlib.py)
 import pycolmap
 
-from drkf_sfm.sfm.camera_model import REFINED_MODEL, convert
+from drkf_sfm.sfm.camera_model import REFINED_MODEL, convert, insane
 from drkf_sfm.sfm.database import set_colmap_verbosity
 
 VARIANTS = {
@@ -37,8 +38,8 @@ def main() -> None:
     rec = pycolmap.Reconstruction(args.model)
     print(f"{args.model}: {rec.num_reg_images()} images, {rec.num_points3D()} points, "
           f"{rec.compute_mean_reprojection_error():.4f} px as mapped\n")
-    print("| variant | wall s | reproj. error (px) | fx | k1 |\n|---|---:|---:|---:|---:|",
-          flush=True)
+    print("| variant | wall s | reproj. error (px) | fx | fy | k1 | lens check |\n"
+          "|---|---:|---:|---:|---:|---:|---|", flush=True)
     for name in args.variants:
         trial = pycolmap.Reconstruction(rec)
         for cid, cam in rec.cameras.items():
@@ -50,10 +51,11 @@ def main() -> None:
         t0 = time.perf_counter()
         pycolmap.bundle_adjustment(trial, opts)
         wall = time.perf_counter() - t0
-        cam = next(iter(trial.cameras.values()))
+        cid, cam = next(iter(trial.cameras.items()))
         p = dict(zip(cam.params_info.split(", "), cam.params))
+        why = insane(rec.cameras[cid], cam) or "sane"
         print(f"| {name} | {wall:.1f} | {trial.compute_mean_reprojection_error():.4f} | "
-              f"{p['fx']:.2f} | {p['k1']:.5f} |", flush=True)
+              f"{p['fx']:.2f} | {p['fy']:.2f} | {p['k1']:.5f} | {why} |", flush=True)
 
 
 if __name__ == "__main__":
