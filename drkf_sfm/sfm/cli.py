@@ -47,7 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="feature conf (default %(default)s; e.g. drkf-mofa, base, sift)")
     p.add_argument("--matcher", default="mutual-nn", metavar="CONF",
                    help="matcher conf (default %(default)s; mutual-nn-ratio: Lowe ratio 0.9, "
-                        "verification 2.5-4.4x faster but weaker photos on repetitive "
+                        "verification 2.5-4.4x faster, a less accurate model on repetitive "
                         "texture; see drkf-sfm match --help)")
     p.add_argument("--pairs", choices=("gps", "exhaustive", "sequential"), default="gps")
     p.add_argument("--num-neighbors", type=int, default=20)
