@@ -4,8 +4,9 @@ Workers compute shards (a few images, or a run of pairs) and send the arrays bac
 own process stays the only writer of features.h5 / matches.h5 and writes the results in the
 order a local run would, so the crash-safety and resume scheme of ``features.h5io`` is
 unchanged and the file is byte-identical to a local run (on the CPU both run PyTorch on one
-thread per item, the in-process default being ``ThreadExecutor``). A shard lost with a killed worker is recomputed by the engine (Dask reschedules the
-tasks of a dead worker, Ray retries them). A remote cluster must see the image folder and
+thread per item, the in-process default being ``ThreadExecutor``). A shard lost with a killed
+worker is recomputed by the engine (Dask reschedules the tasks of a dead worker, Ray retries
+them). A remote cluster must see the image folder and
 features.h5 under the same paths (a shared file system).
 
 Dask is the engine we recommend and test (``[distributed]`` extra): on this 2-core machine a

@@ -42,11 +42,11 @@ def _cached(kind: str, conf: Any, device: str, build) -> Any:
 def extract_shard(names: list[str], model_conf: dict, image_dir: str, resize_max: int | None,
                   device: str) -> list[tuple[str, Any]]:
     """[(name, (pred, size, uncertainty) or the reason it is skipped)] for ``names``."""
-    from ..features.extract import _Lazy, compute_one
+    from ..features.extract import _compute_shard, _Lazy
 
     _one_torch_thread(device)
     extractor = _cached("extract", model_conf, device, lambda: _Lazy(model_conf, device))
-    return [(n, compute_one(extractor, Path(image_dir), n, resize_max)) for n in names]
+    return _compute_shard(names, extractor, Path(image_dir), resize_max)
 
 
 def match_shard(pairs: list[tuple[str, str]], conf: dict, feature_path: str,
@@ -55,17 +55,13 @@ def match_shard(pairs: list[tuple[str, str]], conf: dict, feature_path: str,
     from ..features import h5io
     from ..features.extractors import resolve_device
     from ..matching import confs
-    from ..matching.match import _FeatureCache, _numpy
+    from ..matching.match import _FeatureCache, _match_shard
 
     _one_torch_thread(device)
     _, matcher = _cached("match", conf, device, lambda: confs.resolve(conf))
-    out = []
     with h5io.open_input(feature_path) as ff:
         cache = _FeatureCache(ff, matcher, resolve_device(device))
-        for a, b in pairs:
-            m0, s0 = matcher.match(cache.get(a), cache.get(b))
-            out.append((a, b, *_numpy(m0, s0)))
-    return out
+        return _match_shard(((a, b, cache.get(a), cache.get(b)) for a, b in pairs), matcher)
 
 
 def extract_results(executor: Executor, model_conf: dict, image_dir: Path, names: list[str],

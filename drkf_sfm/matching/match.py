@@ -24,7 +24,7 @@ import os
 import warnings
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 import torch
@@ -98,7 +98,7 @@ def main(conf: str | Mapping[str, Any] | None, pairs: str | Path, features: str 
     return match_path
 
 
-def _match_shard(jobs: list[tuple[str, str, Features, Features]], matcher: BaseMatcher
+def _match_shard(jobs: Iterable[tuple[str, str, Features, Features]], matcher: BaseMatcher
                  ) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
     return [(a, b, *_numpy(*matcher.match(f0, f1))) for a, b, f0, f1 in jobs]
 

@@ -32,8 +32,9 @@ MAPPERS = ("incremental", "global", "hierarchical")
 # and, after --camera-model auto's final full adjustment, the same error (docs/results.md,
 # "DRKF v2"). Each global adjustment stops once an iteration lowers the cost by less than 1e-6
 # (COLMAP's default, 0, runs every one to its iteration cap): with GPS priors each costs 3.5x
-# one without, and this takes a third off caliterra's mapping with the model unchanged to the
-# millimetre (docs/results.md, "Speed"). Mapper options given by the user override both.
+# one without, and this takes a quarter to a third off caliterra's mapping with the model
+# unchanged to the millimetre (docs/results.md, "Speed"). Mapper options given by the user
+# override both.
 DEFAULT_INCREMENTAL = {"mapper.ba_global_ignore_redundant_points3D": True,
                        "ba_global_function_tolerance": 1e-6}
 

@@ -96,14 +96,16 @@ def bench_size(n: int, root: Path, mappers: list[str], executor: str | None,
     runs = [StageRun("simulate", n, round(time.perf_counter() - t0, 2),
                      round(time.process_time() - c0, 2), float("nan"), True)]
     feats, pairs, matches = base / "features.h5", base / "pairs.txt", base / "matches.h5"
-    argv = {"extract": ["extract", str(images), "-o", str(feats), "--overwrite", *FEATURE_ARGS],
-            "pairs": ["pairs", str(images), "-o", str(pairs), "--num-neighbors", "10"],
-            "match": ["match", "--features", str(feats), "--pairs", str(pairs), "-o",
-                      str(matches), "--device", "cpu", "--overwrite"]}
+    stage_argv = {
+        "extract": ["extract", str(images), "-o", str(feats), "--overwrite", *FEATURE_ARGS],
+        "pairs": ["pairs", str(images), "-o", str(pairs), "--num-neighbors", "10"],
+        "match": ["match", "--features", str(feats), "--pairs", str(pairs), "-o", str(matches),
+                  "--device", "cpu", "--overwrite"]}
+    outputs = {"extract": feats, "pairs": pairs, "match": matches}
     for stage in STAGES:
         if stage in stages:
-            runs.append(run_stage(stage, n, argv[stage], log))
-        elif not {"extract": feats, "pairs": pairs, "match": matches}[stage].is_file():
+            runs.append(run_stage(stage, n, stage_argv[stage], log))
+        elif not outputs[stage].is_file():
             raise UserError(f"{stage} is not run (--stages) and its output for {n} photos is "
                             f"not in {base}")
     if executor:
