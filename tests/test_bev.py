@@ -494,6 +494,26 @@ def test_evaluation_resumes_from_pair_cache(tmp_path, monkeypatch):
     assert len(bev.PairCache(cache_file.parent, {}).records) == first["n_pairs"]
 
 
+def test_records_do_not_depend_on_the_number_of_workers(tmp_path):
+    """Pairs scored in parallel threads give the records of a one-thread run, in pair order."""
+    _build_one_per_bin(tmp_path)
+    kw = dict(max_keypoints=512, matcher=_matcher(), progress=False, plot=False)
+    one = bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res1", workers=1,
+                       cache_dir=tmp_path / "cache1", **kw)["sift"]
+    three = bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res3", workers=3,
+                         cache_dir=tmp_path / "cache3", **kw)["sift"]
+    assert three["pairs_reused_from_cache"] == 0
+    pairs1 = json.loads((tmp_path / "res1" / "pairs-sift.json").read_text())
+    pairs3 = json.loads((tmp_path / "res3" / "pairs-sift.json").read_text())
+    assert pairs3 == pairs1 and len(pairs1) == one["n_pairs"] > 3
+    def cached(folder):  # the per-pair cache, as written: in pair order
+        path = next(folder.glob("*/pairs.jsonl"))
+        return [json.loads(line) for line in path.read_text().splitlines()]
+    assert cached(tmp_path / "cache3") == cached(tmp_path / "cache1")
+    with pytest.raises(UserError, match="workers"):
+        bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res0", workers=0, **kw)
+
+
 def test_concurrent_evaluations_into_one_folder_keep_both(tmp_path, monkeypatch):
     """A method that another bev-eval wrote into results.json meanwhile is not overwritten."""
     _build_one_per_bin(tmp_path)

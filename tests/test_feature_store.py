@@ -86,3 +86,39 @@ def test_memory_bound_remember_and_no_folder(tmp_path):
 def test_empty_output_keeps_the_descriptor_width():
     out = fs.as_features({"keypoints": np.zeros((0, 2)), "descriptors": np.zeros((0, 128))})
     assert out["keypoints"].shape == (0, 2) and out["descriptors"].shape == (0, 128)
+
+
+def test_threads_extract_each_picture_once_and_respect_thread_safety(tmp_path):
+    """Several threads asking for the same pictures: each is extracted once, and an extractor
+    that is not thread-safe never runs in two threads at once."""
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    running, overlap, calls = [0], [0], []
+    lock = threading.Lock()
+
+    def slow(image):
+        with lock:
+            running[0] += 1
+            overlap[0] = max(overlap[0], running[0])
+            calls.append(int(image[0, 0]))
+        time.sleep(0.02)
+        with lock:
+            running[0] -= 1
+        return {"keypoints": np.zeros((1, 2)), "descriptors": np.full((1, 2), image[0, 0])}
+
+    imgs = {f"p{v}": np.full((4, 4), v, np.uint8) for v in range(6)}
+    store = fs.FeatureStore(slow, tmp_path / "fp", keep=3)
+    names = [f"p{v % 6}" for v in range(60)]
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda n: store.get(n, lambda: imgs[n], key=n), names))
+    assert sorted(calls) == list(range(6)) and overlap[0] == 1
+    assert [int(f["descriptors"][0, 0]) for f in got] == [int(n[1:]) for n in names]
+
+    slow.thread_safe = True  # now it may run in parallel
+    running[0], overlap[0], calls[:] = 0, 0, []
+    store = fs.FeatureStore(slow, None)
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(lambda n: store.get(n, lambda: imgs[n]), names))
+    assert sorted(calls) == list(range(6)) and overlap[0] > 1

@@ -61,6 +61,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="features and per-pair results (default OUTPUT/cache); share one "
                         "between builds of the same survey to score each pair once")
     p.add_argument("--device", default="auto", help="device for learned extractors")
+    p.add_argument("--workers", type=int, default=None,
+                   help="pairs scored at once (default: one per core; same results for any)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_eval)
 
@@ -89,7 +91,8 @@ def _eval(args: argparse.Namespace) -> int:
 
     results = evaluate(args.bev, args.features, args.output, max_keypoints=args.max_keypoints,
                        device=args.device, max_pairs=args.max_pairs, num_pictures=args.pictures,
-                       progress=not args.no_progress, cache_dir=args.cache_dir)
+                       progress=not args.no_progress, cache_dir=args.cache_dir,
+                       workers=args.workers)
     print(bev_summary_table(results))
     print(f"wrote {args.output}/results.json and {args.output}/curves.png")
     return 0

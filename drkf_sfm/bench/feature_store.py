@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -117,16 +118,43 @@ class FeatureStore:
         self.memory: dict[str, Features] = {}
         self.times: list[float] = []
         self.measured: list[float] = []
+        # ``get`` may be called from several threads: one picture is extracted once, and an
+        # extractor that is not thread-safe runs in one thread at a time
+        self._lock = threading.Lock()
+        self._picture_locks: dict[str, threading.Lock] = {}
+        self._extract_lock = (None if getattr(extractor, "thread_safe", False)
+                              else threading.Lock())
+
+    def _extract(self, image: np.ndarray) -> Features:
+        if self._extract_lock is None:
+            return as_features(self.extractor(image))
+        with self._extract_lock:
+            return as_features(self.extractor(image))
 
     def get(self, name: str, load: Callable[[], np.ndarray], key: str | None = None,
             remember: bool = True) -> Features:
         """Features of the picture called ``name`` in this run; ``load`` reads it (gray uint8).
 
         ``key`` is its store key; None computes ``content_key`` of the loaded picture.
-        ``remember`` holds the result in memory for the next ``get`` of ``name``.
+        ``remember`` holds the result in memory for the next ``get`` of ``name``. Thread-safe.
         """
-        if name in self.memory:
-            return self.memory[name]
+        with self._lock:
+            if name in self.memory:
+                return self.memory[name]
+            picture_lock = self._picture_locks.setdefault(name, threading.Lock())
+        with picture_lock:
+            with self._lock:  # another thread may have made it meanwhile
+                if name in self.memory:
+                    return self.memory[name]
+            feats = self._load_or_extract(load, key)
+            if remember:
+                with self._lock:
+                    if self.keep is not None and len(self.memory) >= self.keep:
+                        self.memory.pop(next(iter(self.memory)))
+                    self.memory[name] = feats
+        return feats
+
+    def _load_or_extract(self, load: Callable[[], np.ndarray], key: str | None) -> Features:
         image = None
         path = None
         if self.folder is not None:
@@ -138,18 +166,14 @@ class FeatureStore:
             feats, seconds = read_features(path)
             if seconds is not None:
                 self.times.append(seconds)
-        else:
-            if image is None:
-                image = load()
-            t0 = time.perf_counter()
-            feats = as_features(self.extractor(image))
-            seconds = time.perf_counter() - t0
-            self.times.append(seconds)
-            self.measured.append(seconds)
-            if path is not None:
-                write_features(path, feats, seconds)
-        if remember:
-            if self.keep is not None and len(self.memory) >= self.keep:
-                self.memory.pop(next(iter(self.memory)))
-            self.memory[name] = feats
+            return feats
+        if image is None:
+            image = load()
+        t0 = time.perf_counter()
+        feats = self._extract(image)
+        seconds = time.perf_counter() - t0
+        self.times.append(seconds)
+        self.measured.append(seconds)
+        if path is not None:
+            write_features(path, feats, seconds)
         return feats

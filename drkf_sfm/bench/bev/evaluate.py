@@ -19,6 +19,7 @@ import numpy as np
 
 from ...atomic import write_json
 from ...errors import UserError
+from ...executor import ThreadExecutor, cpu_count, ordered
 from .. import pose
 from ..feature_store import FeatureStore, file_digest, file_key, safe_name, store_folder
 from .geometry import CORRECT_PX, DEPTH_RADIUS_PX, load_depth, reprojection_errors
@@ -249,10 +250,15 @@ def picture_pairs(pairs: Sequence[Mapping[str, Any]], count: int = 4) -> list[in
 
 
 
+def _each(shard: Sequence[int], fn: Callable) -> list:
+    return [fn(i) for i in shard]
+
+
 def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "outputs/bev_eval",
              max_keypoints: int = 4096, device: str = "auto", max_pairs: int | None = None,
              num_pictures: int = 4, matcher: Callable | None = None, progress: bool = True,
-             plot: bool = True, cache_dir: str | Path | None = None) -> dict[str, Any]:
+             plot: bool = True, cache_dir: str | Path | None = None,
+             workers: int | None = None) -> dict[str, Any]:
     """Score relative pose on the pairs of ``bev`` (folder or bev.json) for each method.
 
     ``methods``: comma-separated names / a list for ``get_extractor``, or (name, callable)
@@ -260,12 +266,17 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
     ``results.json`` ({METHOD: summary}; merged with earlier methods in the same folder),
     ``pairs-METHOD.json``, ``curves.png`` and ``matches/METHOD/*.jpg``; returns the results.
     Features and per-pair records are cached under ``cache_dir`` (default ``output/cache``),
-    so an interrupted run resumes and builds that share pictures share the work.
+    so an interrupted run resumes and builds that share pictures share the work. ``workers``:
+    pairs scored at once, each on one PyTorch thread (default one per core); the results do
+    not depend on it.
     """
     from tqdm import tqdm
 
     from ..evaluate import default_matcher, match_pair, resolve_methods
 
+    workers = cpu_count() if workers is None else workers
+    if workers < 1:
+        raise UserError(f"--workers must be at least 1, not {workers}")
     bev_path = Path(bev)
     root = bev_path if bev_path.is_dir() else bev_path.parent
     data = load_bev(bev_path)
@@ -305,39 +316,57 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
         folder = store_folder(cache_root, fingerprint)
         cache = FeatureCache(extractor, folder, root)
         scored = PairCache(folder, record_settings)
-        records, reused = [], 0
-        bar = tqdm(pairs, desc=f"{name:>12s}", unit="pair", disable=not progress)
-        for i, p in enumerate(bar):
+
+        def score(i: int) -> tuple[int, str, dict[str, Any], bool, tuple | None]:
+            """(index, key, record, newly scored, what a match picture needs) of pair ``i``;
+            runs in a worker thread: the caller writes the records in pair order."""
+            p = pairs[i]
             c0, c1 = images[p["image0"]], images[p["image1"]]
             depth_file = root / c0["depth"] if c0.get("depth") else None
             key = scored.key(cache.key(p["image0"], c0["file"]), cache.key(p["image1"], c1["file"]),
                              c0, c1, file_digest(depth_file) if depth_file else None)
             rec = scored.get(key)
             picture = plot and i in pictures
-            if rec is None or picture:
-                f0, f1 = cache(p["image0"], c0["file"]), cache(p["image1"], c1["file"])
-                m0 = match_pair(f0, f1, matcher)
-                depth0 = load_depth(depth_file) if depth_file else None
-            if rec is None:
+            if rec is not None and not picture:
+                return i, key, rec, False, None
+            f0, f1 = cache(p["image0"], c0["file"]), cache(p["image1"], c1["file"])
+            m0 = match_pair(f0, f1, matcher)
+            depth0 = load_depth(depth_file) if depth_file else None
+            new = rec is None
+            if new:
                 rec, reproj = evaluate_pair(f0, f1, m0, c0, c1, size_of(p["image0"]),
                                             size_of(p["image1"]), depth0)
-                scored.put(key, rec)
-            else:
-                reused += 1
-                if picture:
-                    reproj = match_reprojection(*matched_keypoints(f0, f1, m0), depth0, c0, c1)
-            rec = {"image0": p["image0"], "image1": p["image1"], "rotation_deg": p["rotation_deg"],
-                   "distance_m": p["distance_m"], "synthetic": p["synthetic"], **rec}
-            records.append(rec)
-            if picture:
-                from ...features.images import read_image
-                err = (f"{rec['err_rot']:.2f} deg" if rec["err_rot"] is not None else "failed")
-                draw_matches(read_image(root / c0["file"]), read_image(root / c1["file"]),
-                             *matched_keypoints(f0, f1, m0), reproj,
-                             output / "matches" / safe_name(name)
-                             / f"{i:04d}_{p['rotation_deg']:05.1f}deg.jpg",
-                             f"{name}: {p['rotation_deg']:.1f} deg, {rec['n_matches']} matches, "
-                             f"rotation error {err}")
+            elif picture:
+                reproj = match_reprojection(*matched_keypoints(f0, f1, m0), depth0, c0, c1)
+            return i, key, rec, new, (f0, f1, m0, reproj) if picture else None
+
+        records, reused = [], 0
+        bar = tqdm(total=len(pairs), desc=f"{name:>12s}", unit="pair", disable=not progress)
+        # pairs run in parallel threads (RANSAC and PyTorch release the GIL; the RANSAC seed
+        # is fixed per pair), so the records do not depend on the number of workers
+        with ThreadExecutor(workers) as executor:
+            for i, key, rec, new, drawn in ordered(executor, _each, ([i] for i in range(len(pairs))), score):
+                p = pairs[i]
+                if new:
+                    scored.put(key, rec)
+                else:
+                    reused += 1
+                rec = {"image0": p["image0"], "image1": p["image1"],
+                       "rotation_deg": p["rotation_deg"], "distance_m": p["distance_m"],
+                       "synthetic": p["synthetic"], **rec}
+                records.append(rec)
+                bar.update()
+                if drawn is not None:
+                    from ...features.images import read_image
+                    f0, f1, m0, reproj = drawn
+                    c0, c1 = images[p["image0"]], images[p["image1"]]
+                    err = (f"{rec['err_rot']:.2f} deg" if rec["err_rot"] is not None else "failed")
+                    draw_matches(read_image(root / c0["file"]), read_image(root / c1["file"]),
+                                 *matched_keypoints(f0, f1, m0), reproj,
+                                 output / "matches" / safe_name(name)
+                                 / f"{i:04d}_{p['rotation_deg']:05.1f}deg.jpg",
+                                 f"{name}: {p['rotation_deg']:.1f} deg, {rec['n_matches']} matches, "
+                                 f"rotation error {err}")
         bar.close()
         entry = summarize(records, bin_deg)
         entry.update({
