@@ -50,8 +50,9 @@ class MutualNN(BaseMatcher):
         return {**features, "descriptors": d, "sq": (d * d).sum(1)}
 
     def match(self, data0: Features, data1: Features) -> tuple[torch.Tensor, torch.Tensor]:
-        # one product buffer per matcher and thread, reused pair after pair
-        local = self.__dict__.setdefault("_local", threading.local())
+        # one product buffer per matcher and thread, reused pair after pair; setdefault makes
+        # threads racing on the first call share one threading.local
+        local = self.__dict__.get("_local") or self.__dict__.setdefault("_local", threading.local())
         workspace = local.__dict__.setdefault("workspace", [])
         return mutual_nn(data0["descriptors"], data1["descriptors"], self.conf["ratio"],
                          self.conf["max_distance"], sq0=data0.get("sq"), sq1=data1.get("sq"),
