@@ -2,6 +2,7 @@
 
     python pipelines/bench_verify.py OUT [--pairs 120] [--variants NAME ...]
     python pipelines/bench_verify.py OUT --final DIR --trials 2000   # then: drkf-sfm map ... --database DIR/database.db -o DIR
+    python pipelines/bench_verify.py OUT --final DIR --variant "dyn multiplier 1"
 
 ``OUT`` is a ``reconstruct`` output folder (``database.db``, ``features.h5``, ``matches.h5``).
 A fixed sample of the pairs its database holds matches for is verified with pycolmap's ``estimate_two_view_geometry`` (the
@@ -10,7 +11,8 @@ on one thread, pairs verified, and inliers as a fraction of the current default'
 the sample). Filters drop matches before RANSAC by descriptor distance (mutual NN scores are
 ``1 - d^2 / 4``). This measures cost and a proxy of quality; a change of the default is judged
 by the final model: ``--final DIR`` copies OUT's database to DIR, verifies all its pairs again
-with ``--trials`` (the way ``reconstruct`` does, on all cores, timed) and leaves the mapping to
+with ``--trials`` or a ``--variant``'s RANSAC settings (the way ``reconstruct`` does, on all
+cores, timed) and leaves the mapping to
 ``drkf-sfm map`` on that database, so the two models can be compared.
 """
 
@@ -34,6 +36,9 @@ VARIANTS = {
     "trials 20000": ({"max_num_trials": 20000}, None),
     "trials 2000": ({"max_num_trials": 2000}, None),
     "trials 1000": ({"max_num_trials": 1000}, None),
+    # the trial count RANSAC itself computes for 99.9 % confidence, not three times it
+    "dyn multiplier 1": ({"dyn_num_trials_multiplier": 1.0}, None),
+    "confidence 0.99": ({"confidence": 0.99}, None),
     "d <= 1.0": ({}, 1.0),
     "d <= 0.9": ({}, 0.9),
     "d <= 0.8": ({}, 0.8),
@@ -74,16 +79,17 @@ def run(jobs, ransac: dict, max_distance: float | None) -> tuple[float, int, np.
     return (time.perf_counter() - t) / len(jobs), int((inliers > 0).sum()), inliers
 
 
-def reverify(out: Path, target: Path, trials: int) -> dict:
-    """OUT's database with every pair verified again at ``trials`` RANSAC trials, in ``target``."""
+def reverify(out: Path, target: Path, ransac: dict) -> dict:
+    """OUT's database with every pair verified again with the RANSAC options ``ransac`` (on
+    top of the default's), in ``target``."""
     target.mkdir(parents=True, exist_ok=True)
     db = target / "database.db"
     shutil.copyfile(out / "database.db", db)
     with pycolmap.Database.open(str(db)) as d:
         d.clear_two_view_geometries()
     t = time.perf_counter()
-    pairs, inliers = verify(db, max_num_trials=trials)
-    record = {"source": str(out), "max_num_trials": trials, "verified_pairs": pairs,
+    pairs, inliers = verify(db, **ransac)
+    record = {"source": str(out), "ransac": {**VERIFY_OPTIONS, **ransac}, "verified_pairs": pairs,
               "inlier_matches": inliers, "verify_s": round(time.perf_counter() - t, 1)}
     (target / "verify.json").write_text(json.dumps(record, indent=1))
     return record
@@ -96,11 +102,15 @@ def main() -> None:
     p.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--final", type=Path, metavar="DIR",
                    help="write a re-verified copy of the database to DIR instead")
-    p.add_argument("--trials", type=int, default=VERIFY_OPTIONS["max_num_trials"],
-                   help="RANSAC trial cap of --final")
+    p.add_argument("--trials", type=int, default=None, help="RANSAC trial cap of --final")
+    p.add_argument("--variant", choices=[n for n, (_, d) in VARIANTS.items() if d is None],
+                   default=None, help="RANSAC settings of --final (a variant above)")
     args = p.parse_args()
     if args.final is not None:
-        print(reverify(args.output, args.final, args.trials))
+        ransac = dict(VARIANTS[args.variant][0]) if args.variant else {}
+        if args.trials is not None:
+            ransac["max_num_trials"] = args.trials
+        print(reverify(args.output, args.final, ransac))
         return
     jobs = load(args.output, args.pairs)
     counts = [len(j[4]) for j in jobs]
