@@ -65,7 +65,41 @@ def load(out: Path, n: int, seed: int = 0):
     return jobs
 
 
-def run(jobs, ransac: dict, max_distance: float | None) -> tuple[float, int, np.ndarray]:
+def essential_first(c1, p1, c2, p2, m, tvg) -> pycolmap.TwoViewGeometry:
+    """COLMAP's calibrated two-view estimate without its fundamental-matrix RANSAC: the
+    essential matrix (cameras with a focal prior) and the homography that flags planar or
+    panoramic pairs; the full ``estimate_two_view_geometry`` when E finds too few inliers.
+
+    What is left out is COLMAP's E/F inlier comparison, which only matters when a focal prior
+    is wrong; its cost is about 40 % of a pair's verification.
+    """
+    x1, x2 = p1[m[:, 0]], p2[m[:, 1]]
+    if c1.has_prior_focal_length and c2.has_prior_focal_length:
+        E = pycolmap.estimate_essential_matrix(x1, x2, c1, c2, tvg.ransac)
+        if E is not None and E["num_inliers"] >= tvg.min_num_inliers:
+            H = pycolmap.estimate_homography_matrix(x1, x2, tvg.ransac)
+            h_inliers = H["num_inliers"] if H is not None else 0
+            planar = h_inliers / E["num_inliers"] > tvg.max_H_inlier_ratio
+            Config = pycolmap.TwoViewGeometryConfiguration
+            mask = np.asarray(H["inlier_mask"] if planar and h_inliers > E["num_inliers"]
+                              else E["inlier_mask"], bool).reshape(-1)
+            return pycolmap.TwoViewGeometry(
+                config=Config.PLANAR_OR_PANORAMIC if planar else Config.CALIBRATED,
+                E=E["E"], H=H["H"] if H is not None else np.eye(3),
+                inlier_matches=np.ascontiguousarray(m[mask]),
+                cam2_from_cam1=E["cam2_from_cam1"])
+    return pycolmap.estimate_two_view_geometry(c1, p1, c2, p2, np.ascontiguousarray(m), tvg)
+
+
+# variants that replace the estimate itself (same RANSAC options as the default)
+ESTIMATORS = {"E and H only": essential_first}
+VARIANTS.update({name: ({}, None) for name in ESTIMATORS})
+
+
+def run(jobs, ransac: dict, max_distance: float | None,
+        estimate=None) -> tuple[float, int, np.ndarray]:
+    estimate = estimate or (lambda c1, p1, c2, p2, m, tvg: pycolmap.estimate_two_view_geometry(
+        c1, p1, c2, p2, np.ascontiguousarray(m), tvg))
     tvg = two_view_options(0, **ransac)
     inliers = np.zeros(len(jobs), int)
     t = time.perf_counter()
@@ -74,7 +108,7 @@ def run(jobs, ransac: dict, max_distance: float | None) -> tuple[float, int, np.
             m = m[s >= 1 - max_distance ** 2 / 4]
         if len(m) < tvg.min_num_inliers:
             continue
-        g = pycolmap.estimate_two_view_geometry(c1, p1, c2, p2, np.ascontiguousarray(m), tvg)
+        g = estimate(c1, p1, c2, p2, m, tvg)
         inliers[k] = len(g.inlier_matches) if len(g.inlier_matches) >= tvg.min_num_inliers else 0
     return (time.perf_counter() - t) / len(jobs), int((inliers > 0).sum()), inliers
 
@@ -120,7 +154,7 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for name in args.variants:
         ransac, dist = VARIANTS[name]
-        sec, ok, inl = run(jobs, ransac, dist)
+        sec, ok, inl = run(jobs, ransac, dist, ESTIMATORS.get(name))
         if base is None:
             base = inl if name == "default" else run(jobs, {}, None)[2]
         lose = int(((base > 0) & (inl < 0.9 * base)).sum())
