@@ -514,6 +514,29 @@ def test_records_do_not_depend_on_the_number_of_workers(tmp_path):
         bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res0", workers=0, **kw)
 
 
+def test_rescore_from_cached_features_reproduces_the_records(tmp_path):
+    """pipelines/bev_rescore.py: records scored again from the cached features alone equal
+    the cached ones, and a changed cached record is reported."""
+    from conftest import load_pipeline
+
+    _build_one_per_bin(tmp_path)
+    bev.evaluate(tmp_path / "bev", "sift", tmp_path / "res", max_keypoints=512, progress=False,
+                 plot=False, cache_dir=tmp_path / "cache")
+    rescore = load_pipeline("bev_rescore").rescore
+    n, diffs = rescore(tmp_path / "bev", tmp_path / "cache", "sift", every=2, workers=2,
+                       max_keypoints=512)
+    total = len(bev.load_bev(tmp_path / "bev")["pairs"])
+    assert total >= 3 and n == (total + 1) // 2 and diffs == []
+    path = next((tmp_path / "cache").glob("*/pairs.jsonl"))
+    lines = path.read_text().splitlines()
+    first = json.loads(lines[0])
+    first["record"]["n_inliers"] += 1
+    path.write_text("\n".join([json.dumps(first)] + lines[1:]) + "\n")
+    n, diffs = rescore(tmp_path / "bev", tmp_path / "cache", "sift", every=2, workers=2,
+                       max_keypoints=512)
+    assert len(diffs) == 1 and first["key"] in diffs[0]
+
+
 def test_concurrent_evaluations_into_one_folder_keep_both(tmp_path, monkeypatch):
     """A method that another bev-eval wrote into results.json meanwhile is not overwritten."""
     _build_one_per_bin(tmp_path)
