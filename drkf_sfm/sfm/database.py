@@ -243,11 +243,13 @@ def _unique_pairs(pairs: Sequence[tuple[str, str]], names: set[str]) -> list[tup
 
 
 # RANSAC for mutual-NN matches of learned features (inlier ratios of 10-80%, so the trial cap,
-# not the confidence, ends most pairs). LO-RANSAC finds a pair's model early; hloc's 20,000
+# not the confidence, ends many pairs). LO-RANSAC finds a pair's model early; hloc's 20,000
 # trials mostly re-confirm it, at four times the cost of the 5,000 here, for a few percent
-# more inliers on the weakest pairs (see the verification table in the docs).
+# more inliers on the weakest pairs. A pair that reaches 99.9 % confidence stops there, not at
+# three times that trial count (pycolmap's margin): the same models, caliterra's verification
+# 28 % faster (see the verification tables in docs/results.md).
 VERIFY_OPTIONS = MappingProxyType({"max_num_trials": 5000, "min_inlier_ratio": 0.1,
-                                   "confidence": 0.999, "dyn_num_trials_multiplier": 3.0})
+                                   "confidence": 0.999, "dyn_num_trials_multiplier": 1.0})
 
 
 def two_view_options(random_seed: int = 0, **ransac: float) -> pycolmap.TwoViewGeometryOptions:
