@@ -51,3 +51,26 @@ def test_unknown_mapper_is_a_user_error(tmp_path):
 
     with pytest.raises(UserError, match="GlobalPipelineOptions"):
         set_options(pycolmap.GlobalPipelineOptions(), {"nope": 1}, "pycolmap.GlobalPipelineOptions")
+
+
+def test_a_mapper_without_callbacks_shows_it_is_alive(monkeypatch, capsys, tmp_path):
+    """Global and hierarchical mapping report no progress of their own: the bar redraws its
+    elapsed time while pycolmap runs, and stops doing so when the run ends."""
+    import re
+    import time
+
+    from drkf_sfm.sfm import mapping
+
+    monkeypatch.setattr(mapping, "HEARTBEAT_S", 0.05)
+
+    def slow_mapper(database, images, work, options):
+        time.sleep(0.6)
+        return {0: "model"}
+
+    models = mapping._one_run("global", slow_mapper, tmp_path / "db", tmp_path, tmp_path, None)
+    assert models == {0: "model"}
+    err = capsys.readouterr().err
+    redraws = re.findall(r"\[map\] global SfM:\s+0%", err)
+    assert len(redraws) >= 4, err  # the first draw and several heartbeats
+    assert "1/1" in err
+    assert not [t for t in __import__("threading").enumerate() if t.name == "map-heartbeat"]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import threading
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -147,11 +148,27 @@ def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: 
                     pipeline)
 
 
+HEARTBEAT_S = 5.0  # how often the bar of a mapper without callbacks redraws its elapsed time
+
+
 def _one_run(name: str, mapping_fn: Any, database_path: Path, image_dir: Path, work: Path,
              pipeline: Any) -> dict:
-    """A mapper without per-image callbacks: one step of progress for the whole run."""
+    """A mapper without per-image callbacks: one step of progress for the whole run, redrawn
+    every ``HEARTBEAT_S`` so its elapsed time shows the run is alive (it can take an hour)."""
     with logging_redirect_tqdm(), tqdm(total=1, desc=f"[map] {name} SfM", unit="run") as bar:
-        models = mapping_fn(str(database_path), str(image_dir), str(work), options=pipeline)
+        done = threading.Event()
+
+        def heartbeat() -> None:  # runs only while pycolmap has released the GIL
+            while not done.wait(HEARTBEAT_S):
+                bar.refresh()
+
+        beat = threading.Thread(target=heartbeat, name="map-heartbeat", daemon=True)
+        beat.start()
+        try:
+            models = mapping_fn(str(database_path), str(image_dir), str(work), options=pipeline)
+        finally:
+            done.set()
+            beat.join()
         bar.update(1)
     return models
 
