@@ -158,7 +158,7 @@ def _one_run(name: str, mapping_fn: Any, database_path: Path, image_dir: Path, w
     with logging_redirect_tqdm(), tqdm(total=1, desc=f"[map] {name} SfM", unit="run") as bar:
         done = threading.Event()
 
-        def heartbeat() -> None:  # runs only while pycolmap has released the GIL
+        def heartbeat() -> None:  # pycolmap releases the GIL while it maps (seen: 5 s ticks)
             while not done.wait(HEARTBEAT_S):
                 bar.refresh()
 
