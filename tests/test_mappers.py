@@ -41,11 +41,6 @@ def test_mapper_recovers_true_poses(survey, mapper):
     report = json.loads((survey["out"] / "report.json").read_text())
     assert report["settings"]["mapper"] == mapper
     assert report["georegistration"]["registered"], report["georegistration"]
-    if mapper == "hierarchical":  # the merged clusters were adjusted together
-        before, after = report["merged_adjustment"]["reprojection_error_px"]
-        assert after <= before, report["merged_adjustment"]
-    else:
-        assert "merged_adjustment" not in report
 
 
 def test_unknown_mapper_is_a_user_error(tmp_path):

@@ -173,29 +173,6 @@ def _one_run(name: str, mapping_fn: Any, database_path: Path, image_dir: Path, w
     return models
 
 
-# COLMAP's own mapper thresholds for keeping an observation (IncrementalMapper options)
-MERGED_MAX_REPROJ_PX = 4.0
-MERGED_MIN_TRI_ANGLE_DEG = 1.5
-
-
-def adjust_merged(rec: pycolmap.Reconstruction) -> dict[str, Any]:
-    """One bundle adjustment of a model merged from separately mapped clusters (the
-    hierarchical mapper merges its clusters by similarity and never adjusts them together: at
-    2,000 photos the merged model had 3.47 px mean reprojection error). Observations COLMAP's
-    mapper would not keep are dropped before and after; returns what changed."""
-    before = rec.compute_mean_reprojection_error()
-    obs = pycolmap.ObservationManager(rec)
-    dropped = obs.filter_all_points3D(MERGED_MAX_REPROJ_PX, MERGED_MIN_TRI_ANGLE_DEG)
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.print_summary = False
-    opts.ceres.solver_options.function_tolerance = 1e-6  # as the mapper's global adjustments
-    pycolmap.bundle_adjustment(rec, opts)
-    dropped += obs.filter_all_points3D(MERGED_MAX_REPROJ_PX, MERGED_MIN_TRI_ANGLE_DEG)
-    return {"reprojection_error_px": [round(before, 4),
-                                      round(rec.compute_mean_reprojection_error(), 4)],
-            "filtered_observations": int(dropped), "points3D": rec.num_points3D()}
-
-
 def _non_empty(models: Mapping[int, pycolmap.Reconstruction] | None
                ) -> dict[int, pycolmap.Reconstruction]:
     return {k: m for k, m in (models or {}).items() if m.num_reg_images() > 0}
@@ -272,13 +249,6 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         shutil.rmtree(second)
         if notes is not None:
             notes["rescue"] = decision
-    if mapper == "hierarchical":
-        adjusted = adjust_merged(rec)
-        logger.info("[map] merged clusters adjusted together: %.2f -> %.2f px, %d observations "
-                    "filtered", *adjusted["reprojection_error_px"],
-                    adjusted["filtered_observations"])
-        if notes is not None:
-            notes["merged_adjustment"] = adjusted
     write_model(rec, model_dir)
     if len(models) == 1:
         shutil.rmtree(work, ignore_errors=True)

@@ -113,7 +113,6 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     else:
         logger.info("[map] %s mapping%s", mapper, " with GPS priors" if use_priors else "")
         timer.data.pop("rescue", None)
-        timer.data.pop("merged_adjustment", None)
         with timer.timed("map"):
             rec = mapping.run_mapping(database_path, image_dir, model_dir,
                                       use_priors=use_priors, verbose=verbose,
@@ -152,7 +151,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     with timer.timed("report"):
         report.write_ply(rec, output_dir)
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
-    for key in ("camera_model", "rescue", "merged_adjustment", "dropped_far_from_gps"):
+    for key in ("camera_model", "rescue", "dropped_far_from_gps"):
         if key in timer.data:
             rep[key] = timer.data[key]
     report.write_json(output_dir / "report.json", rep)
