@@ -36,8 +36,11 @@ VARIANTS = {
     "trials 20000": ({"max_num_trials": 20000}, None),
     "trials 2000": ({"max_num_trials": 2000}, None),
     "trials 1000": ({"max_num_trials": 1000}, None),
-    # the trial count RANSAC itself computes for 99.9 % confidence, not three times it
+    # the trial count RANSAC itself computes for 99.9 % confidence (the default since
+    # 6101971), and pycolmap's three times it (the default before): named, so that commands
+    # comparing the two mean the same whatever the default is
     "dyn multiplier 1": ({"dyn_num_trials_multiplier": 1.0}, None),
+    "dyn multiplier 3": ({"dyn_num_trials_multiplier": 3.0}, None),
     "confidence 0.99": ({"confidence": 0.99}, None),
     "d <= 1.0": ({}, 1.0),
     "d <= 0.9": ({}, 0.9),
@@ -137,7 +140,9 @@ def main() -> None:
     p.add_argument("--final", type=Path, metavar="DIR",
                    help="write a re-verified copy of the database to DIR instead")
     p.add_argument("--trials", type=int, default=None, help="RANSAC trial cap of --final")
-    p.add_argument("--variant", choices=[n for n, (_, d) in VARIANTS.items() if d is None],
+    # --final re-verifies through sfm.database.verify: only variants that change RANSAC settings
+    p.add_argument("--variant", choices=[n for n, (_, d) in VARIANTS.items()
+                                         if d is None and n not in ESTIMATORS],
                    default=None, help="RANSAC settings of --final (a variant above)")
     args = p.parse_args()
     if args.final is not None:
