@@ -2,7 +2,7 @@
 
     python pipelines/bev_rescore.py BEV CACHE --features drkf [--every K] [--workers W]
 
-Copies the method's cached features (``CACHE/FINGERPRINT/*.npz``) into a fresh cache, scores
+Links the method's cached features (``CACHE/FINGERPRINT/*.npz``) into a fresh cache, scores
 every K-th pair of BEV again (pairs are sorted by rotation bin, so this samples every bin,
 real and synthetic) through ``bench.bev.evaluate`` (matching, RANSAC, pose errors
 and match precision recomputed; no picture is extracted again) and compares every record with
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -49,8 +48,8 @@ def rescore(bev_dir: Path, cache: Path, method: str, every: int, workers: int | 
         fresh_cache = Path(tmp) / "cache"
         fresh = store_folder(fresh_cache, extractor.fingerprint)
         fresh.mkdir(parents=True)
-        for f in original.glob("*.npz"):
-            shutil.copy2(f, fresh / f.name)
+        for f in original.glob("*.npz"):  # only read: links, not copies of every picture's file
+            (fresh / f.name).symlink_to(f.resolve())
 
         def no_extraction(image):
             raise AssertionError("a picture missing from the cache would be extracted")

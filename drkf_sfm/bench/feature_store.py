@@ -29,6 +29,7 @@ import hashlib
 import re
 import threading
 import time
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -122,14 +123,8 @@ class FeatureStore:
         # extractor that is not thread-safe runs in one thread at a time
         self._lock = threading.Lock()
         self._picture_locks: dict[str, threading.Lock] = {}
-        self._extract_lock = (None if getattr(extractor, "thread_safe", False)
+        self._extract_lock = (nullcontext() if getattr(extractor, "thread_safe", False)
                               else threading.Lock())
-
-    def _extract(self, image: np.ndarray) -> Features:
-        if self._extract_lock is None:
-            return as_features(self.extractor(image))
-        with self._extract_lock:
-            return as_features(self.extractor(image))
 
     def get(self, name: str, load: Callable[[], np.ndarray], key: str | None = None,
             remember: bool = True) -> Features:
@@ -170,7 +165,8 @@ class FeatureStore:
         if image is None:
             image = load()
         t0 = time.perf_counter()
-        feats = self._extract(image)
+        with self._extract_lock:
+            feats = as_features(self.extractor(image))
         seconds = time.perf_counter() - t0
         self.times.append(seconds)
         self.measured.append(seconds)
