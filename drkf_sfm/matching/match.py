@@ -33,6 +33,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..errors import UserError
 from ..executor import local_executor, ordered
+from .. import heap
 from ..features import h5io
 from ..features.extractors import resolve_device
 from . import confs
@@ -142,6 +143,7 @@ class _FeatureCache:
                  size: int = CACHE_IMAGES):
         self.f, self.matcher, self.device, self.size = f, matcher, device, size
         self.items: OrderedDict[str, Features] = OrderedDict()
+        self.trimmer = heap.Trimmer(size)  # evicted sets: their memory back to the system
 
     def get(self, name: str) -> Features:
         if name in self.items:
@@ -160,4 +162,5 @@ class _FeatureCache:
         self.items[name] = feats = self.matcher.prepare(feats)
         if len(self.items) > self.size:
             self.items.popitem(last=False)
+            self.trimmer.tick()
         return feats
