@@ -10,6 +10,13 @@ so "register image" includes the new image's triangulation and local bundle adju
 4 logs no header for those). The table
 gives seconds and counts per step for each log, so the cost of GPS priors shows up as the step
 that grows.
+
+With ``GLOG_v=2`` in the environment of the ``map`` run, COLMAP also logs Ceres' report of
+every bundle adjustment; ``--adjustments`` then adds a table of them per step (count, seconds,
+iterations, and how many stopped at the iteration cap rather than converging):
+
+    GLOG_v=2 drkf-sfm map IMAGES --database DB -o OUT --verbose > map.log 2>&1
+    python pipelines/profile_mapping.py --adjustments map.log
 """
 
 from __future__ import annotations
@@ -52,9 +59,36 @@ def profile(log: Path) -> tuple[dict[str, float], dict[str, int], float]:
     return seconds, counts, total
 
 
+_REPORT = re.compile(r"\] (.*) report$")
+_FIELD = re.compile(r"^\s*(Iterations|Time|Termination) : (\S+)")
+
+
+def adjustments(log: Path) -> dict[str, list[float]]:
+    """Ceres reports per "step: kind" -> [count, seconds, iterations, not converged]."""
+    out: dict[str, list[float]] = defaultdict(lambda: [0, 0.0, 0, 0])
+    lines = _ANSI.sub("", log.read_text(errors="replace")).replace("\r", "\n").splitlines()
+    step = "other"
+    for i, raw in enumerate(lines):
+        m = _LINE.search(raw.strip())
+        if m:
+            step = next((name for key, name in _STEPS if key in m.group(3)), step)
+        r = _REPORT.search(raw)
+        if not r or "Pose refinement" in r.group(1):
+            continue
+        fields = dict(f.groups() for f in map(_FIELD.match, lines[i + 1:i + 10]) if f)
+        row = out[f"{step}: {r.group(1)}"]
+        row[0] += 1
+        row[1] += float(fields.get("Time", 0))
+        row[2] += int(fields.get("Iterations", 0))
+        row[3] += fields.get("Termination") == "NO_CONVERGENCE"
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("logs", nargs="+", type=Path)
+    ap.add_argument("--adjustments", action="store_true",
+                    help="also tabulate Ceres' reports (the map run needs GLOG_v=2)")
     args = ap.parse_args()
     results = [profile(p) for p in args.logs]
     steps = sorted({s for sec, _, _ in results for s in sec}, key=lambda s: -results[0][0].get(s, 0))
@@ -64,6 +98,15 @@ def main() -> None:
         print(f"| {s} | " + " | ".join(f"{sec.get(s, 0):.1f} s ({cnt.get(s, 0)})"
                                       for sec, cnt, _ in results) + " |")
     print("| total | " + " | ".join(f"{t:.1f} s" for _, _, t in results) + " |")
+    if args.adjustments:
+        tables = [adjustments(p) for p in args.logs]
+        print("\n| bundle adjustments: count, s, iterations, at the cap | "
+              + " | ".join(p.name for p in args.logs) + " |")
+        print("|---|" + "---:|" * len(args.logs))
+        for k in sorted({k for t in tables for k in t}, key=lambda k: -tables[0].get(k, [0, 0])[1]):
+            print(f"| {k} | " + " | ".join(
+                "{:.0f}, {:.1f} s, {:.0f}, {:.0f}".format(*t[k]) if k in t else "-"
+                for t in tables) + " |")
 
 
 if __name__ == "__main__":

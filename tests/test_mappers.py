@@ -53,6 +53,23 @@ def test_unknown_mapper_is_a_user_error(tmp_path):
         set_options(pycolmap.GlobalPipelineOptions(), {"nope": 1}, "pycolmap.GlobalPipelineOptions")
 
 
+def test_mapper_option_values_as_a_user_types_them():
+    import pycolmap
+
+    from drkf_sfm.sfm.cli import _parse_options
+    from drkf_sfm.sfm.mapping import set_options
+
+    opts = _parse_options(["use_robust_loss_on_prior_position=False", "ba_global_frames_ratio=1.2",
+                           "mapper.init_min_num_inliers=50", "snapshot_path=/tmp/x"])
+    assert opts == {"use_robust_loss_on_prior_position": False, "ba_global_frames_ratio": 1.2,
+                    "mapper.init_min_num_inliers": 50, "snapshot_path": "/tmp/x"}
+    o = set_options(pycolmap.IncrementalPipelineOptions(), opts)
+    assert o.use_robust_loss_on_prior_position is False and o.mapper.init_min_num_inliers == 50
+    with pytest.raises(UserError, match=r"init_min_num_inliers='many': expects a int") as e:
+        set_options(pycolmap.IncrementalPipelineOptions(), {"mapper.init_min_num_inliers": "many"})
+    assert len(str(e.value)) < 200  # not pybind11's dump of every option
+
+
 def test_a_mapper_without_callbacks_shows_it_is_alive(monkeypatch, capsys, tmp_path):
     """Global and hierarchical mapping report no progress of their own: the bar redraws its
     elapsed time while pycolmap runs, and stops doing so when the run ends."""

@@ -135,7 +135,8 @@ def _diagnosis(output_dir: Path) -> str:
 
 
 def _parse_options(items: list[str]) -> dict:
-    """``NAME=VALUE`` strings -> {name: value}, values read as JSON when they parse."""
+    """``NAME=VALUE`` strings -> {name: value}, values read as JSON when they parse (and
+    Python's ``True`` / ``False`` spelled either way), else kept as strings."""
     import json
 
     out = {}
@@ -143,6 +144,9 @@ def _parse_options(items: list[str]) -> dict:
         name, sep, value = item.partition("=")
         if not sep or not name:
             raise UserError(f"--mapper-option takes NAME=VALUE, not {item!r}")
+        if value.strip().lower() in ("true", "false"):
+            out[name] = value.strip().lower() == "true"
+            continue
         try:
             out[name] = json.loads(value)
         except ValueError:

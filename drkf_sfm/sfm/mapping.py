@@ -63,8 +63,10 @@ def set_options(target: Any, options: Mapping[str, Any],
             raise UserError(f"unknown mapper option {key!r} (see {what})")
         try:
             setattr(obj, path[-1], value)
-        except (TypeError, ValueError) as e:
-            raise UserError(f"mapper option {key}={value!r}: {e}") from None
+        except (TypeError, ValueError):
+            current = getattr(obj, path[-1])  # pybind11's message lists the whole options object
+            raise UserError(f"mapper option {key}={value!r}: expects a "
+                            f"{type(current).__name__} (currently {current!r})") from None
     return target
 
 
