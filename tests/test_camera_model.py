@@ -1,6 +1,7 @@
 """The auto camera model: SIMPLE_RADIAL for mapping, OPENCV only where it is safe."""
 
 import json
+import shutil
 
 import pycolmap
 import pytest
@@ -65,3 +66,40 @@ def test_too_few_photos_keep_simple_radial():
     rec = pycolmap.Reconstruction()
     kept, decision = camera_model.refine(rec)
     assert kept is rec and decision["kept"] == "SIMPLE_RADIAL" and "too few" in decision["reason"]
+
+
+def test_focal_against_the_exif_prior(caliterra_recon, tmp_path):
+    """The real model maps near its EXIF focal (no warning, in report.json); the same model
+    with its focal squeezed to 0.3x, as a flat block can map, gets a warning naming the ratio,
+    shown in the HTML report too."""
+    from drkf_sfm.export import html_report, survey
+
+    out = caliterra_recon["out"]
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    table, warnings = camera_model.focal_against_prior(rec, out / "database.db")
+    assert warnings == [] and table and all(0.9 < t["ratio"] < 1.1 for t in table.values())
+    report = json.loads((out / "report.json").read_text())
+    assert report["focal_vs_prior"] == table and "warnings" not in report
+
+    squeezed = pycolmap.Reconstruction(rec)
+    for cid, cam in list(squeezed.cameras.items()):
+        cam.params = [p * 0.3 if name in ("f", "fx", "fy") else p
+                      for name, p in zip(cam.params_info.split(", "), cam.params)]
+        squeezed.cameras[cid] = cam
+    table, warnings = camera_model.focal_against_prior(squeezed, out / "database.db")
+    assert len(warnings) == len(table) >= 1
+    ratio = next(iter(table.values()))["ratio"]
+    assert 0.25 < ratio < 0.35
+    assert f"{ratio:.2f}x its EXIF prior" in warnings[0]
+    assert "ba_refine_focal_length=false" in warnings[0]
+
+    for f in ("report.json", "export.json"):
+        shutil.copy(out / f, tmp_path / f)
+    shutil.copytree(out / "sparse", tmp_path / "sparse")
+    shutil.copy(out / "database.db", tmp_path / "database.db")
+    shutil.copy(out / "features.h5", tmp_path / "features.h5")
+    rep = json.loads((tmp_path / "report.json").read_text())
+    rep["warnings"] = warnings
+    (tmp_path / "report.json").write_text(json.dumps(rep))
+    page = html_report.build(survey.load(tmp_path, image_dir=caliterra_recon["images"]))
+    assert "Warning: camera" in page and f"{ratio:.2f}x its EXIF prior" in page

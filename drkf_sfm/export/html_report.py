@@ -78,6 +78,11 @@ def _cards(survey: Survey) -> str:
     return '<div class="cards">' + "".join(out) + "</div>"
 
 
+def _warnings(survey: Survey) -> str:
+    return "".join(f'<p class="bad">Warning: {_e(w)}</p>'
+                   for w in survey.report.get("warnings") or [])
+
+
 def _table(head: list[str], rows: list[list[Any]], numeric: set[int] = frozenset()) -> str:
     th = "".join(f"<th>{_e(h)}</th>" for h in head)
     body = "".join("<tr>" + "".join(
@@ -204,7 +209,7 @@ def build(survey: Survey, files: list[str] = ()) -> str:
         f"<h1>Survey report: {_e(survey.output_dir.name)}</h1>",
         f'<p class="sub">drkf-sfm {_e(__version__)}, written {_e(now)}'
         + (f", features {_e(settings.get('features'))}" if settings else "") + "</p>",
-        "<h2>Summary</h2>", _cards(survey),
+        "<h2>Summary</h2>", _cards(survey), _warnings(survey),
         "<h2>Geo-registration</h2>", _georef(survey),
         "<h2>Time per stage</h2>", _timings(survey),
         "<h2>Top view: cameras against GPS</h2>", _fig(figures.top_view(survey), "top view"),

@@ -13,6 +13,7 @@ SIMPLE_RADIAL, and ``report.json`` says which model was kept and why.
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any
 
 import pycolmap
@@ -34,6 +35,11 @@ MAX_TANGENTIAL = 0.01  # |p1|, |p2|
 # to 4 decimals in 3-4x the time (caliterra, seneca: docs/results.md "Scale"), and the time
 # grows with the survey: a 2,000-photo model was still refining after 17 minutes.
 FUNCTION_TOLERANCE = 1e-6
+# A mapped focal this far from the EXIF prior is worth a warning: on flat ground focal length
+# and depth trade against each other and the reprojection error cannot tell (a 2,000-photo
+# simulated block once mapped at 0.26x its true focal with 0.23 px: docs/results.md "Speed").
+# The shared surveys map within 2-4 % of their priors.
+MAX_PRIOR_DEVIATION = 0.25
 
 
 def convert(cam: pycolmap.Camera, model: str) -> pycolmap.Camera:
@@ -103,3 +109,28 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL
     decision.update(kept=model, reason=f"well constrained and sane; reprojection error "
                                        f"{before:.3f} -> {after:.3f} px")
     return trial, decision
+
+
+def focal_against_prior(rec: pycolmap.Reconstruction, database_path: str | Path
+                        ) -> tuple[dict[str, dict[str, float]], list[str]]:
+    """Each camera's focal in ``rec`` against its EXIF prior in the database (cameras with
+    no EXIF focal are left out): ({camera id: prior, mapped, ratio}, warning lines)."""
+    db = pycolmap.Database.open(str(database_path))
+    try:
+        priors = {c.camera_id: c for c in db.read_all_cameras() if c.has_prior_focal_length}
+    finally:
+        db.close()
+    table, warnings = {}, []
+    for cid, cam in rec.cameras.items():
+        if cid not in priors:
+            continue
+        f0, f = priors[cid].mean_focal_length(), cam.mean_focal_length()
+        table[str(cid)] = {"prior_px": round(f0, 1), "mapped_px": round(f, 1),
+                           "ratio": round(f / f0, 3)}
+        if abs(f / f0 - 1) > MAX_PRIOR_DEVIATION:
+            warnings.append(
+                f"camera {cid}: the model's focal length is {f:.0f} px, {f / f0:.2f}x its EXIF "
+                f"prior of {f0:.0f} px. Over flat ground focal length and depth can trade "
+                f"against each other, so the model's heights may be scaled. If the EXIF focal is "
+                f"right, map again with it fixed: --mapper-option ba_refine_focal_length=false")
+    return table, warnings

@@ -125,6 +125,15 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
             mapping.write_model(rec, model_dir)
             timer.data["camera_model"] = decision
             logger.info("[camera] %s kept: %s", decision["kept"], decision["reason"])
+        timer.data.pop("focal_vs_prior", None)
+        timer.data.pop("warnings", None)
+        if rec is not None:
+            table, warnings = camera_models.focal_against_prior(rec, database_path)
+            timer.data["focal_vs_prior"] = table
+            if warnings:
+                timer.data["warnings"] = warnings
+            for line in warnings:
+                logger.warning("warning: %s", line)
 
     geo = None
     if rec is not None and any(p is not None for p in gps.values()):
@@ -151,7 +160,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     with timer.timed("report"):
         report.write_ply(rec, output_dir)
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
-    for key in ("camera_model", "rescue", "dropped_far_from_gps"):
+    for key in ("camera_model", "focal_vs_prior", "warnings", "rescue", "dropped_far_from_gps"):
         if key in timer.data:
             rep[key] = timer.data[key]
     report.write_json(output_dir / "report.json", rep)
