@@ -1,5 +1,6 @@
 """heap.trim gives freed heap memory back to the system (the matcher's flat memory)."""
 
+import os
 import subprocess
 import sys
 
@@ -35,8 +36,11 @@ print(before, kept, after, ok)
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's allocator")
 def test_trim_returns_fragmented_free_memory():
+    # glibc's own tuning variables would change the outcome (Dask's nanny, run by an earlier
+    # test in this process, sets MALLOC_TRIM_THRESHOLD_ for its workers)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
     out = subprocess.run([sys.executable, "-c", FRAGMENT], capture_output=True, text=True,
-                         check=True).stdout.split()
+                         check=True, env=env).stdout.split()
     before, kept, after = map(float, out[:3])
     if out[3] != "True":
         pytest.skip("this C library has no malloc_trim")
