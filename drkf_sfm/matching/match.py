@@ -31,9 +31,9 @@ import torch
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from .. import heap
 from ..errors import UserError
 from ..executor import local_executor, ordered
-from .. import heap
 from ..features import h5io
 from ..features.extractors import resolve_device
 from . import confs
