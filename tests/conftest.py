@@ -44,6 +44,16 @@ def caliterra_recon(tmp_path_factory):
     return {"images": images, "out": out, "rec": rec, "seconds": time.perf_counter() - t0}
 
 
+def copy_outputs(out: Path, dst: Path) -> Path:
+    """What the exports read of an output folder (not matches.h5), into a folder a test may
+    change."""
+    dst.mkdir(parents=True)
+    shutil.copytree(out / "sparse", dst / "sparse")
+    for f in ("report.json", "database.db", "features.h5", "export.json"):
+        shutil.copy(out / f, dst / f)
+    return dst
+
+
 def load_pipeline(name: str):
     """Import ``pipelines/NAME.py`` (a script folder, not a package) as a module."""
     spec = importlib.util.spec_from_file_location(name, _REPO / "pipelines" / f"{name}.py")

@@ -1,12 +1,13 @@
 """The auto camera model: SIMPLE_RADIAL for mapping, OPENCV only where it is safe."""
 
 import json
-import shutil
 
 import pycolmap
 import pytest
 
 from drkf_sfm.sfm import camera_model
+
+from conftest import copy_outputs  # noqa: E402
 
 
 def _opencv(fx, fy, k1=0.0, k2=0.0, p1=0.0, p2=0.0):
@@ -93,13 +94,9 @@ def test_focal_against_the_exif_prior(caliterra_recon, tmp_path):
     assert f"{ratio:.2f}x its EXIF prior" in warnings[0]
     assert "ba_refine_focal_length=false" in warnings[0]
 
-    for f in ("report.json", "export.json"):
-        shutil.copy(out / f, tmp_path / f)
-    shutil.copytree(out / "sparse", tmp_path / "sparse")
-    shutil.copy(out / "database.db", tmp_path / "database.db")
-    shutil.copy(out / "features.h5", tmp_path / "features.h5")
-    rep = json.loads((tmp_path / "report.json").read_text())
+    copy = copy_outputs(out, tmp_path / "o")
+    rep = json.loads((copy / "report.json").read_text())
     rep["warnings"] = warnings
-    (tmp_path / "report.json").write_text(json.dumps(rep))
-    page = html_report.build(survey.load(tmp_path, image_dir=caliterra_recon["images"]))
+    (copy / "report.json").write_text(json.dumps(rep))
+    page = html_report.build(survey.load(copy, image_dir=caliterra_recon["images"]))
     assert "Warning: camera" in page and f"{ratio:.2f}x its EXIF prior" in page

@@ -22,7 +22,7 @@ from drkf_sfm.export import figures, geojson, html_report, kml, las, survey
 from drkf_sfm.export.survey import focus_box, height_mask, in_box
 from drkf_sfm.sfm import exif, georef
 
-from conftest import CALITERRA, CALITERRA_SUBSET, load_pipeline  # noqa: E402
+from conftest import CALITERRA, CALITERRA_SUBSET, copy_outputs, load_pipeline  # noqa: E402
 
 needs_data = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra dataset not present")
 ORIGIN = (30.171, -98.090, 350.0)   # caliterra, Texas: UTM 14N
@@ -86,15 +86,6 @@ def out(caliterra_recon) -> Path:
 @pytest.fixture(scope="module")
 def report(out) -> dict:
     return json.loads((out / "report.json").read_text())
-
-
-def _copy_outputs(out: Path, dst: Path) -> Path:
-    """What the exports read (not matches.h5), into a folder a test may change."""
-    dst.mkdir(parents=True)
-    shutil.copytree(out / "sparse", dst / "sparse")
-    for f in ("report.json", "database.db", "features.h5", "export.json"):
-        shutil.copy(out / f, dst / f)
-    return dst
 
 
 def _cloud(out: Path) -> Path:
@@ -162,7 +153,7 @@ def test_las_round_trip_crs_fields_and_camera_centres(out, report, caliterra_rec
 
 @needs_data
 def test_export_command_other_crs(out, tmp_path):
-    copy = _copy_outputs(out, tmp_path / "o")
+    copy = copy_outputs(out, tmp_path / "o")
     assert cli.main(["export", str(copy), "--crs", "EPSG:2277"]) == 0
     cloud = laspy.read(_cloud(copy))
     assert cloud.header.parse_crs().to_epsg() == 2277
@@ -194,7 +185,7 @@ def test_geojson_and_kml_list_every_photo_with_why(out, tmp_path, caliterra_reco
     images = tmp_path / "images"
     shutil.copytree(caliterra_recon["images"], images)
     shutil.copy(CALITERRA / "IMG_9420.jpg", images / "IMG_9420.jpg")
-    copy = _copy_outputs(out, tmp_path / "o")
+    copy = copy_outputs(out, tmp_path / "o")
     export.write_all(copy, image_dir=images, strict=True)
     names = CALITERRA_SUBSET + ["IMG_9420.jpg"]
 
@@ -335,7 +326,7 @@ def test_html_report_renders_offline_in_chromium(out, tmp_path):
 
 @needs_data
 def test_las_without_compressor_and_laz_with_it(out, tmp_path):
-    copy = _copy_outputs(out, tmp_path / "o")
+    copy = copy_outputs(out, tmp_path / "o")
     s = survey.load(copy, None)
     path = las.write(s, compress=False)
     assert path.name == "points.las" and not (copy / "points.laz").exists()
@@ -355,7 +346,7 @@ def test_las_without_compressor_and_laz_with_it(out, tmp_path):
 
 @needs_data
 def test_model_without_georegistration_exports_no_cloud(out, tmp_path):
-    copy = _copy_outputs(out, tmp_path / "o")
+    copy = copy_outputs(out, tmp_path / "o")
     assert "local ENU at" in figures._top_view_title(survey.load(copy))
     rep = json.loads((copy / "report.json").read_text())
     rep["georegistration"] = {"registered": False, "reason": "no image has GPS",
@@ -377,7 +368,7 @@ def test_model_without_georegistration_exports_no_cloud(out, tmp_path):
 
 @needs_data
 def test_a_failing_export_does_not_lose_the_run(out, tmp_path, monkeypatch, caplog):
-    copy = _copy_outputs(out, tmp_path / "o")
+    copy = copy_outputs(out, tmp_path / "o")
 
     def broken(*args, **kwargs):
         raise RuntimeError("disk on fire")

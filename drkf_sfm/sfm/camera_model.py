@@ -115,11 +115,8 @@ def focal_against_prior(rec: pycolmap.Reconstruction, database_path: str | Path
                         ) -> tuple[dict[str, dict[str, float]], list[str]]:
     """Each camera's focal in ``rec`` against its EXIF prior in the database (cameras with
     no EXIF focal are left out): ({camera id: prior, mapped, ratio}, warning lines)."""
-    db = pycolmap.Database.open(str(database_path))
-    try:
+    with pycolmap.Database.open(str(database_path)) as db:
         priors = {c.camera_id: c for c in db.read_all_cameras() if c.has_prior_focal_length}
-    finally:
-        db.close()
     table, warnings = {}, []
     for cid, cam in rec.cameras.items():
         if cid not in priors:
