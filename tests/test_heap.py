@@ -8,25 +8,39 @@ import pytest
 
 from drkf_sfm import heap
 
-# A fresh interpreter, so that this process's allocator state cannot decide the outcome: after
-# one large block is freed, glibc serves 200 KB blocks from the heap instead of mmap; small
-# live blocks between them keep the freed memory in the process until malloc_trim.
+# A fresh interpreter, so that this process's allocator state cannot decide the outcome. The
+# blocks come from glibc's malloc itself (Python's and numpy's own allocators would decide where
+# they land): 1,500 blocks of 200 KB, each followed by a small block that stays live, with the
+# mmap threshold fixed above 200 KB so they come from the heap. Freeing the big ones leaves
+# 300 MB of free pages between live blocks, which free() cannot give back; malloc_trim can.
 FRAGMENT = r"""
-import sys
-import numpy as np
+import ctypes, ctypes.util
 from drkf_sfm import heap
+
+if heap._malloc_trim() is None:  # not glibc
+    print(0, 0, 0, False)
+    raise SystemExit
+libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+libc.mallopt(M_MMAP_THRESHOLD, 1 << 20)
+libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)  # so that free() itself never trims the heap's top
 
 def rss_mb():
     with open("/proc/self/status") as f:
         return next(int(l.split()[1]) for l in f if l.startswith("VmRSS")) / 1024
 
-np.ones(8 << 20, np.uint8)  # freed at once: raises glibc's mmap threshold to 8 MB
 big, small = [], []
 for _ in range(1500):
-    big.append(np.ones(200_000, np.uint8))
-    small.append(np.ones(16, np.uint8).tobytes() * 8)  # a live block after each big one
+    p = libc.malloc(200_000)
+    ctypes.memset(p, 1, 200_000)  # touched, so the pages count in RSS
+    big.append(p)
+    small.append(libc.malloc(64))
 before = rss_mb()
-big.clear()
+for p in big:
+    libc.free(p)
 kept = rss_mb()
 ok = heap.trim()
 after = rss_mb()
@@ -38,7 +52,7 @@ print(before, kept, after, ok)
 def test_trim_returns_fragmented_free_memory():
     # glibc's own tuning variables would change the outcome (Dask's nanny, run by an earlier
     # test in this process, sets MALLOC_TRIM_THRESHOLD_ for its workers)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MALLOC_", "GLIBC_TUNABLES"))}
     out = subprocess.run([sys.executable, "-c", FRAGMENT], capture_output=True, text=True,
                          check=True, env=env).stdout.split()
     before, kept, after = map(float, out[:3])
