@@ -67,6 +67,10 @@ def test_too_few_photos_keep_simple_radial():
     rec = pycolmap.Reconstruction()
     kept, decision = camera_model.refine(rec)
     assert kept is rec and decision["kept"] == "SIMPLE_RADIAL" and "too few" in decision["reason"]
+    # `drkf-sfm map` takes a database of any model: the report names the one mapped with
+    rec.add_camera(pycolmap.Camera.create_from_model_name(1, "PINHOLE", 500.0, 640, 480))
+    _, decision = camera_model.refine(rec)
+    assert decision["mapped_with"] == decision["kept"] == "PINHOLE"
 
 
 def test_focal_against_the_exif_prior(caliterra_recon, tmp_path):

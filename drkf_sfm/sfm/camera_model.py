@@ -81,7 +81,9 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL
            ) -> tuple[pycolmap.Reconstruction, dict[str, Any]]:
     """``rec`` bundle-adjusted under ``model`` if that is well constrained, sane and no worse;
     else ``rec`` itself. Returns (model to keep, decision for report.json)."""
-    decision: dict[str, Any] = {"mapped_with": MAPPING_MODEL, "tried": model, "kept": MAPPING_MODEL}
+    # the database's model (SIMPLE_RADIAL under --camera-model auto; `map` takes any)
+    mapped = "/".join(sorted({cam.model.name for cam in rec.cameras.values()})) or MAPPING_MODEL
+    decision: dict[str, Any] = {"mapped_with": mapped, "tried": model, "kept": mapped}
     n_img, n_pts = rec.num_reg_images(), rec.num_points3D()
     if n_img < MIN_IMAGES or n_pts < MIN_POINTS:
         decision["reason"] = (f"{n_img} registered photos and {n_pts} points are too few to "
@@ -97,7 +99,7 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL
     opts.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE
     pycolmap.bundle_adjustment(trial, opts)
     after = trial.compute_mean_reprojection_error()
-    decision.update(reprojection_error_px={MAPPING_MODEL: round(before, 4), model: round(after, 4)})
+    decision.update(reprojection_error_px={mapped: round(before, 4), model: round(after, 4)})
     for cid, cam in trial.cameras.items():
         why = insane(old[cid], cam)
         if why:
