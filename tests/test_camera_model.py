@@ -1,6 +1,7 @@
 """The auto camera model: SIMPLE_RADIAL for mapping, OPENCV only where it is safe."""
 
 import json
+import shutil
 
 import pycolmap
 import pytest
@@ -104,3 +105,32 @@ def test_focal_against_the_exif_prior(caliterra_recon, tmp_path):
     (copy / "report.json").write_text(json.dumps(rep))
     page = html_report.build(survey.load(copy, image_dir=caliterra_recon["images"]))
     assert "Warning: camera" in page and f"{ratio:.2f}x its EXIF prior" in page
+
+
+def test_a_wrong_exif_focal_is_mapped_again_with_the_focal_refined(caliterra_recon, tmp_path):
+    """Held at a prior 20 % too short, the lens refinement wants far more than an EXIF focal
+    can be off: the photos are mapped again with the focal refined, as COLMAP does, and
+    report.json says so. The real prior is held and refined without a second try."""
+    from drkf_sfm.sfm import exif, reconstruct
+
+    out, images = caliterra_recon["out"], caliterra_recon["images"]
+    report = json.loads((out / "report.json").read_text())
+    assert report["mapping_focal"]["held"] is True and "first_try" not in report["mapping_focal"]
+
+    database = tmp_path / "database.db"
+    shutil.copy(out / "database.db", database)
+    with pycolmap.Database.open(str(database)) as db:
+        cam = db.read_all_cameras()[0]
+        prior = cam.mean_focal_length()
+        cam.params = [p * 0.8 if name in ("f", "fx", "fy") else p
+                      for name, p in zip(cam.params_info.split(", "), cam.params)]
+        db.update_camera(cam)
+    gps = {n: exif.read_gps(images / n) for n in sorted(p.name for p in images.iterdir())}
+    rec = reconstruct.map_and_register(database, images, tmp_path / "out", gps, camera_model="auto")
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    note = report["mapping_focal"]
+    assert note["held"] is False and "mapped again" in note["reason"], note
+    assert note["first_try"]["focal_change"] > camera_model.MAX_HELD_FOCAL_CHANGE
+    assert rec.num_reg_images() == len(list(images.iterdir()))
+    # the second try finds the lens the real prior gives, not the wrong prior
+    assert abs(next(iter(rec.cameras.values())).mean_focal_length() / prior - 1) < 0.1

@@ -91,3 +91,38 @@ def test_a_mapper_without_callbacks_shows_it_is_alive(monkeypatch, capsys, tmp_p
     assert len(redraws) >= 4, err  # the first draw and several heartbeats
     assert "1/1" in err
     assert not [t for t in __import__("threading").enumerate() if t.name == "map-heartbeat"]
+
+
+def test_focal_held_at_its_exif_prior_while_mapping(survey, tmp_path):
+    """With GPS priors and an EXIF focal on every camera the focal stays at the prior through
+    incremental mapping (the lens refinement frees it later); without one it is refined."""
+    import shutil
+
+    import pycolmap
+
+    from drkf_sfm.sfm import mapping
+
+    database = survey["out"] / "database.db"
+    if not database.is_file():  # this test run alone
+        reconstruct.run(survey["images"], survey["out"], **SETTINGS)
+    with pycolmap.Database.open(str(database)) as db:
+        prior = db.read_all_cameras()[0]
+    assert prior.has_prior_focal_length and mapping.holds_focal(database, use_priors=True)
+    assert not mapping.holds_focal(database, use_priors=False)
+    notes: dict = {}
+    held = mapping.run_mapping(database, survey["images"], tmp_path / "held" / "sparse" / "0",
+                               hold_focal=True, notes=notes)
+    free = mapping.run_mapping(database, survey["images"], tmp_path / "free" / "sparse" / "0",
+                               hold_focal=False)
+    assert held.num_reg_images() == free.num_reg_images() == len(survey["truth"].names)
+    f0 = prior.mean_focal_length()
+    assert abs(held.cameras[prior.camera_id].mean_focal_length() - f0) < 1e-9
+    assert abs(free.cameras[prior.camera_id].mean_focal_length() - f0) > 1e-3
+    assert notes["mapping_focal"]["held"] is True
+    # one camera without an EXIF focal (COLMAP's 1.2x guess) must be refined
+    guess = tmp_path / "guess.db"
+    shutil.copy(database, guess)
+    with pycolmap.Database.open(str(guess)) as db:
+        prior.has_prior_focal_length = False
+        db.update_camera(prior)
+    assert not mapping.holds_focal(guess, use_priors=True)

@@ -7,7 +7,8 @@ fewer photos (fx/fy running to 2-5x the prior). So ``reconstruct --camera-model 
 finished model once more under ``OPENCV`` (``convert``: focal, principal point and k1 carried
 over), keeping it only when the model is well constrained and the result is physically sane and
 no worse; otherwise the SIMPLE_RADIAL model stays. Either way as many photos register as with
-SIMPLE_RADIAL, and ``report.json`` says which model was kept and why.
+SIMPLE_RADIAL, and ``report.json`` says which model was kept and why. Where the mapper held the
+focal at its EXIF prior (``mapping.FIXED_FOCAL``) this refinement is the first to free it.
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ MIN_IMAGES, MIN_POINTS = 8, 1000
 # when the refined lens is physically sane
 MAX_ASPECT = 0.01  # |fx / fy - 1|
 MAX_FOCAL_CHANGE = 0.05  # relative to the SIMPLE_RADIAL focal
+# When the mapper held the focal at its EXIF prior (``mapping.FIXED_FOCAL``) the refinement is
+# the first adjustment to free it, so it may move as far as an EXIF focal can be off
+MAX_HELD_FOCAL_CHANGE = 0.10
 MAX_RADIAL = 0.5  # |k1|, |k2| of a survey lens at normalised image coordinates
 MAX_TANGENTIAL = 0.01  # |p1|, |p2|
 # Stop the refinement when an iteration lowers the cost by less than this fraction. Ceres'
@@ -62,13 +66,14 @@ def _params(cam: pycolmap.Camera) -> dict[str, float]:
     return {k: float(v) for k, v in zip(cam.params_info.split(", "), cam.params)}
 
 
-def insane(before: pycolmap.Camera, after: pycolmap.Camera) -> str | None:
+def insane(before: pycolmap.Camera, after: pycolmap.Camera,
+           max_focal_change: float = MAX_FOCAL_CHANGE) -> str | None:
     """Why a refined OPENCV camera is not physically plausible (None if it is)."""
     p = _params(after)
     f0 = before.mean_focal_length()
     if abs(p["fx"] / p["fy"] - 1) > MAX_ASPECT:
         return f"fx/fy = {p['fx'] / p['fy']:.3f}"
-    if abs(after.mean_focal_length() / f0 - 1) > MAX_FOCAL_CHANGE:
+    if abs(after.mean_focal_length() / f0 - 1) > max_focal_change:
         return f"focal moved from {f0:.0f} to {after.mean_focal_length():.0f} px"
     if max(abs(p["k1"]), abs(p["k2"])) > MAX_RADIAL:
         return f"radial terms k1 {p['k1']:.3f}, k2 {p['k2']:.3f}"
@@ -77,10 +82,12 @@ def insane(before: pycolmap.Camera, after: pycolmap.Camera) -> str | None:
     return None
 
 
-def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL
+def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held: bool = False
            ) -> tuple[pycolmap.Reconstruction, dict[str, Any]]:
     """``rec`` bundle-adjusted under ``model`` if that is well constrained, sane and no worse;
-    else ``rec`` itself. Returns (model to keep, decision for report.json)."""
+    else ``rec`` itself. Returns (model to keep, decision for report.json). ``focal_held``:
+    the mapper kept the focal at its EXIF prior (the focal may move ``MAX_HELD_FOCAL_CHANGE``);
+    when the refinement wants more, the decision carries a ``warning``."""
     # the database's model (SIMPLE_RADIAL under --camera-model auto; `map` takes any)
     mapped = "/".join(sorted({cam.model.name for cam in rec.cameras.values()})) or MAPPING_MODEL
     decision: dict[str, Any] = {"mapped_with": mapped, "tried": model, "kept": mapped}
@@ -100,10 +107,19 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL
     pycolmap.bundle_adjustment(trial, opts)
     after = trial.compute_mean_reprojection_error()
     decision.update(reprojection_error_px={mapped: round(before, 4), model: round(after, 4)})
+    limit = MAX_HELD_FOCAL_CHANGE if focal_held else MAX_FOCAL_CHANGE
     for cid, cam in trial.cameras.items():
-        why = insane(old[cid], cam)
+        why = insane(old[cid], cam, limit)
         if why:
             decision["reason"] = f"camera {cid}: {why}, not a plausible lens"
+            change = cam.mean_focal_length() / old[cid].mean_focal_length() - 1
+            if focal_held and abs(change) > limit:
+                decision["focal_change"] = round(change, 4)
+                decision["warning"] = (
+                    f"camera {cid}: mapped at its EXIF focal of {old[cid].mean_focal_length():.0f}"
+                    f" px, the lens refinement moved it to {cam.mean_focal_length():.0f} px "
+                    f"({change:+.0%}). The EXIF focal may be wrong (or the ground too flat to "
+                    f"tell): map again with --mapper-option ba_refine_focal_length=true")
             return rec, decision
     if not after <= before or trial.num_reg_images() < n_img:
         decision["reason"] = f"{model} did not lower the reprojection error ({before:.3f} -> {after:.3f} px)"

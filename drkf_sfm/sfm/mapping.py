@@ -33,11 +33,31 @@ MAPPERS = ("incremental", "global", "hierarchical")
 # and, after --camera-model auto's final full adjustment, the same error (docs/results.md,
 # "DRKF v2"). Each global adjustment stops once an iteration lowers the cost by less than 1e-6
 # (COLMAP's default, 0, runs every one to its iteration cap): with GPS priors each costs 3.5x
-# one without, and this takes a quarter to a third off caliterra's mapping with the model
-# unchanged to the millimetre (docs/results.md, "Speed"). Mapper options given by the user
-# override both.
+# one without (docs/results.md, "Speed"). Mapper options given by the user override these.
 DEFAULT_INCREMENTAL = {"mapper.ba_global_ignore_redundant_points3D": True,
                        "ba_global_function_tolerance": 1e-6}
+# With GPS priors and an EXIF focal on every camera, the focal length stays at its prior while
+# mapping, and is freed only by the final lens refinement (``camera_model.refine``). Over flat
+# ground focal length and depth trade against each other: the adjustments with priors spent
+# most of their time creeping along that direction, and stopping them earlier (1e-5) let a
+# 2,000-photo simulated block slide to 0.26x its focal. With the focal held, 1e-5 is safe: that
+# block maps in 490 s instead of 848 with smaller pose errors against the truth, also from a
+# prior 4 % off, and caliterra in half the time (docs/results.md, "Speed").
+FIXED_FOCAL = {"ba_refine_focal_length": False, "ba_global_function_tolerance": 1e-5}
+
+
+def holds_focal(database_path: str | Path, use_priors: bool) -> bool:
+    """Whether mapping keeps the focal at its EXIF prior (``FIXED_FOCAL``): with priors and an
+    EXIF focal on every camera (else COLMAP's guess, 1.2x the long side, must be refined)."""
+    if not use_priors:
+        return False
+    with pycolmap.Database.open(str(database_path)) as db:
+        cameras = db.read_all_cameras()
+    return bool(cameras) and all(c.has_prior_focal_length for c in cameras)
+
+
+def incremental_defaults(fixed_focal: bool) -> dict[str, Any]:
+    return {**DEFAULT_INCREMENTAL, **(FIXED_FOCAL if fixed_focal else {})}
 
 
 def is_complete(model_dir: str | Path) -> bool:
@@ -110,12 +130,13 @@ def check_mapper(mapper: str) -> str:
 
 def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
                  random_seed: int, num_threads: int, options: Mapping[str, Any],
-                 num_images: int, input_path: Path | None = None) -> dict:
+                 num_images: int, input_path: Path | None = None,
+                 fixed_focal: bool = False) -> dict:
     pipeline = pycolmap.IncrementalPipelineOptions(
         num_threads=num_threads, random_seed=random_seed,
         use_prior_position=use_priors,
         use_robust_loss_on_prior_position=use_priors)
-    set_options(pipeline, {**DEFAULT_INCREMENTAL, **options})
+    set_options(pipeline, {**incremental_defaults(fixed_focal), **options})
     with _Progress(num_images) as progress, logging_redirect_tqdm():
         return pycolmap.incremental_mapping(
             str(database_path), str(image_dir), str(work), options=pipeline,
@@ -126,7 +147,7 @@ def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: b
 
 def _global(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
             random_seed: int, num_threads: int, options: Mapping[str, Any],
-            num_images: int) -> dict:
+            num_images: int, fixed_focal: bool = False) -> dict:
     if use_priors:
         logger.info("[map] the global mapper takes no GPS priors (pycolmap %s); the model is "
                     "geo-registered to GPS afterwards", pycolmap.__version__)
@@ -139,12 +160,12 @@ def _global(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
 
 def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
                   random_seed: int, num_threads: int, options: Mapping[str, Any],
-                  num_images: int) -> dict:
+                  num_images: int, fixed_focal: bool = False) -> dict:
     pipeline = pycolmap.HierarchicalPipelineOptions(num_threads=num_threads)
     inc = pipeline.incremental_options
     inc.random_seed, inc.num_threads = random_seed, num_threads
     inc.use_prior_position = inc.use_robust_loss_on_prior_position = use_priors
-    set_options(inc, DEFAULT_INCREMENTAL)
+    set_options(inc, incremental_defaults(fixed_focal))
     set_options(pipeline, options, "pycolmap.HierarchicalPipelineOptions")
     return _one_run("hierarchical", pycolmap.hierarchical_mapping, database_path, image_dir, work,
                     pipeline)
@@ -187,7 +208,8 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
                 use_priors: bool = True, random_seed: int = 0, num_threads: int = 2,
                 verbose: bool = False, options: Mapping[str, Any] | None = None,
                 mapper: str = "incremental", rescue: bool = True,
-                notes: dict[str, Any] | None = None) -> pycolmap.Reconstruction | None:
+                notes: dict[str, Any] | None = None, hold_focal: bool = False
+                ) -> pycolmap.Reconstruction | None:
     """Map with ``mapper`` (``MAPPERS``); writes the largest model to ``model_dir`` and
     returns it.
 
@@ -199,7 +221,9 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     frame. Returns None when nothing could be reconstructed. Other models are left in
     ``model_dir/../models``. With ``rescue`` (incremental mapper), photos left out get a
     second pass with relaxed thresholds (``sfm.rescue``); its decision goes to
-    ``notes["rescue"]``.
+    ``notes["rescue"]``. ``hold_focal``: the caller refines the lens afterwards, so the
+    focal may stay at its EXIF prior while mapping (``FIXED_FOCAL``, ``holds_focal``); what
+    was done goes to ``notes["mapping_focal"]``.
     """
     check_mapper(mapper)
     set_colmap_verbosity(verbose)
@@ -210,8 +234,17 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     use_priors = use_priors and database_has_priors(database_path)
     with pycolmap.Database.open(str(database_path)) as db:
         num_images = db.num_images()
+    # the global mapper takes no priors, so nothing holds its scale against a held focal
+    freed = any(k.split(".")[-1] == "ba_refine_focal_length" and v
+                for k, v in (options or {}).items())  # the user's choice: COLMAP's defaults
+    fixed_focal = (hold_focal and not freed and mapper != "global"
+                   and holds_focal(database_path, use_priors))
+    if notes is not None:
+        notes["mapping_focal"] = _focal_note(fixed_focal, use_priors, mapper, options or {},
+                                              hold_focal)
     models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
-                                         random_seed, num_threads, options or {}, num_images))
+                                         random_seed, num_threads, options or {}, num_images,
+                                         fixed_focal=fixed_focal))
     if not models and rescue and mapper == "incremental":
         logger.info("[map] no initial pair found; trying once more with a relaxed initial pair "
                     "(%s)", ", ".join(f"{k}={v}" for k, v in rescue_pass.RELAXED_INIT.items()))
@@ -220,7 +253,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         models = _non_empty(_incremental(Path(database_path), Path(image_dir), work, use_priors,
                                          random_seed, num_threads,
                                          {**rescue_pass.RELAXED_INIT, **(options or {})},
-                                         num_images))
+                                         num_images, fixed_focal=fixed_focal))
         if notes is not None:
             notes["rescue"] = {"tried": True, "relaxed": rescue_pass.RELAXED_INIT,
                                "kept": "relaxed initial pair" if models else "none",
@@ -245,7 +278,8 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
             rec, first_dir, second,
             lambda out, opts, start: _incremental(Path(database_path), Path(image_dir), out,
                                                   use_priors, random_seed, num_threads, opts,
-                                                  num_images, input_path=start),
+                                                  num_images, input_path=start,
+                                                  fixed_focal=fixed_focal),
             options or {})
         shutil.rmtree(first_dir)  # the kept model is written to model_dir below
         shutil.rmtree(second)
@@ -259,6 +293,23 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
                 rec.compute_mean_reprojection_error(),
                 " (GPS priors)" if use_priors and mapper != "global" else "")
     return rec
+
+
+def _focal_note(fixed: bool, use_priors: bool, mapper: str, options: Mapping[str, Any],
+                hold: bool) -> dict[str, Any]:
+    """report.json's ``mapping_focal``: whether the focal stayed at its EXIF prior, and why."""
+    for key, value in options.items():  # incremental_options.* for the hierarchical mapper
+        if key.split(".")[-1] == "ba_refine_focal_length":
+            return {"held": not value, "reason": f"mapper option {key}={value}"}
+    if fixed:
+        why = "GPS priors and an EXIF focal on every camera; the lens refinement frees it"
+    elif mapper == "global":
+        why = "the global mapper takes no GPS priors"
+    elif not hold:
+        why = "no lens refinement follows (--camera-model is not auto)"
+    else:
+        why = "no GPS priors" if not use_priors else "a camera has no EXIF focal"
+    return {"held": fixed, "reason": why}
 
 
 def write_model(rec: pycolmap.Reconstruction, model_dir: str | Path) -> None:

@@ -98,6 +98,11 @@ class Stages:
         self.timings[stage] = round(time.perf_counter() - t0, 2)
         self.data["timings_s"][stage] = self.timings[stage]
 
+    def add(self, stage: str, seconds: float) -> None:
+        """Count ``seconds`` of earlier work (a first try) in ``stage``'s time."""
+        self.timings[stage] = round((self.timings.get(stage) or 0.0) + seconds, 2)
+        self.data["timings_s"][stage] = self.timings[stage]
+
     def skip(self, stage: str) -> None:
         """Record a stage as resumed: its time is the one recorded when it ran."""
         self.timings[stage] = self.data["timings_s"].get(stage)
