@@ -134,3 +134,26 @@ def test_a_wrong_exif_focal_is_mapped_again_with_the_focal_refined(caliterra_rec
     assert rec.num_reg_images() == len(list(images.iterdir()))
     # the second try finds the lens the real prior gives, not the wrong prior
     assert abs(next(iter(rec.cameras.values())).mean_focal_length() / prior - 1) < 0.1
+
+
+def test_no_model_with_the_focal_held_is_mapped_again_refined(tmp_path):
+    from drkf_sfm.sfm.stages import Stages
+
+    stages, calls = Stages(tmp_path), []
+
+    def map_once(options):  # as reconstruct's: times the stage, records mapping_focal
+        calls.append(dict(options))
+        with stages.timed("map"):
+            held = not options.get("ba_refine_focal_length", False)
+            stages.data["mapping_focal"] = {"held": held, "reason": "test"}
+            return None if held else pycolmap.Reconstruction()
+
+    rec = camera_model.map_and_refine(map_once, {}, stages)
+    assert rec is not None and calls == [{}, {"ba_refine_focal_length": True}]
+    assert stages.data["mapping_focal"]["held"] is False
+    assert "no model" in stages.data["mapping_focal"]["reason"]
+    assert stages.data["camera_model"]["kept"] == "SIMPLE_RADIAL"  # too few photos to refine
+    # the user's own choice is never overridden
+    calls.clear()
+    assert camera_model.map_and_refine(map_once, {"ba_refine_focal_length": False}, stages) is None
+    assert calls == [{"ba_refine_focal_length": False}]

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Mapping
 
 import pycolmap
 
@@ -127,6 +127,56 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
     decision.update(kept=model, reason=f"well constrained and sane; reprojection error "
                                        f"{before:.3f} -> {after:.3f} px")
     return trial, decision
+
+
+FOCAL_OPTION = "ba_refine_focal_length"
+
+
+def map_and_refine(map_once: Callable[[Mapping[str, Any] | None], pycolmap.Reconstruction | None],
+                   options: Mapping[str, Any] | None, stages: Any, refine_lens: bool = True
+                   ) -> pycolmap.Reconstruction | None:
+    """Map (``map_once(mapper options)``, which records ``mapping_focal`` in ``stages.data``),
+    then ``refine`` the lens. A mapping that held the focal at its EXIF prior and built no
+    model, or whose refinement wants the focal moved beyond ``MAX_HELD_FOCAL_CHANGE``, had a
+    wrong prior: map again with the focal refined, as COLMAP does (caliterra with its prior at
+    0.8x: 0.94 px held, 0.75 px refined; docs/results.md "Speed"). The decision goes to
+    ``stages.data["camera_model"]``; the first try's time counts in the map stage's."""
+    options = dict(options or {})
+    chosen = any(k.split(".")[-1] == FOCAL_OPTION for k in options)  # the user's own choice
+    rec = map_once(options)
+    if not refine_lens:
+        return rec
+    retry = {**options, FOCAL_OPTION: True}
+    if rec is None and stages.data["mapping_focal"]["held"] and not chosen:
+        logger.warning("warning: no model with the focal held at its EXIF prior; mapping "
+                       "again with the focal refined")
+        seconds = stages.timings["map"]
+        rec = map_once(retry)
+        stages.add("map", seconds)
+        stages.data["mapping_focal"] = {
+            "held": False, "reason": "no model with the focal held at its EXIF prior: mapped "
+            "again with the focal refined"}
+    if rec is None:
+        return None
+    with stages.timed("camera_model"):
+        rec, decision = refine(rec, focal_held=stages.data["mapping_focal"]["held"])
+    if "warning" in decision and not chosen:
+        logger.warning("warning: the lens refinement moved the EXIF focal by %+.0f %%: mapping "
+                       "again with the focal refined", 100 * decision["focal_change"])
+        seconds = stages.timings["map"] + stages.timings["camera_model"]
+        rec = map_once(retry)
+        stages.add("map", seconds)
+        stages.data["mapping_focal"] = {
+            "held": False, "reason": "the lens refinement moved the EXIF focal of the first try "
+            f"beyond {MAX_HELD_FOCAL_CHANGE:.0%}: mapped again with the focal refined",
+            "first_try": decision}
+        if rec is None:
+            return None
+        with stages.timed("camera_model"):
+            rec, decision = refine(rec)
+    stages.data["camera_model"] = decision
+    logger.info("[camera] %s kept: %s", decision["kept"], decision["reason"])
+    return rec
 
 
 def focal_against_prior(rec: pycolmap.Reconstruction, database_path: str | Path

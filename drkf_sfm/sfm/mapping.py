@@ -41,7 +41,7 @@ DEFAULT_INCREMENTAL = {"mapper.ba_global_ignore_redundant_points3D": True,
 # ground focal length and depth trade against each other: the adjustments with priors spent
 # most of their time creeping along that direction, and stopping them earlier (1e-5) let a
 # 2,000-photo simulated block slide to 0.26x its focal. With the focal held, 1e-5 is safe: that
-# block maps in 490 s instead of 848 with smaller pose errors against the truth, also from a
+# block maps in 490 s instead of 628 with smaller pose errors against the truth, also from a
 # prior 4 % off, and caliterra in half the time (docs/results.md, "Speed").
 FIXED_FOCAL = {"ba_refine_focal_length": False, "ba_global_function_tolerance": 1e-5}
 
@@ -234,9 +234,9 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     use_priors = use_priors and database_has_priors(database_path)
     with pycolmap.Database.open(str(database_path)) as db:
         num_images = db.num_images()
-    # the global mapper takes no priors, so nothing holds its scale against a held focal
     freed = any(k.split(".")[-1] == "ba_refine_focal_length" and v
                 for k, v in (options or {}).items())  # the user's choice: COLMAP's defaults
+    # the global mapper takes no priors, so nothing holds its scale against a held focal
     fixed_focal = (hold_focal and not freed and mapper != "global"
                    and holds_focal(database_path, use_priors))
     if notes is not None:

@@ -114,42 +114,20 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         logger.info("[map] %s mapping%s", mapper, " with GPS priors" if use_priors else "")
         for key in ("rescue", "mapping_focal", "camera_model", "dropped_far_from_gps"):
             timer.data.pop(key, None)
+
         auto = camera_model == camera_models.AUTO
 
         def map_once(options: Mapping[str, Any] | None) -> pycolmap.Reconstruction | None:
             with timer.timed("map"):
-                return mapping.run_mapping(database_path, image_dir, model_dir,
-                                           use_priors=use_priors, verbose=verbose,
-                                           options=options, mapper=mapper, notes=timer.data,
-                                           hold_focal=auto)
+                model = mapping.run_mapping(database_path, image_dir, model_dir,
+                                            use_priors=use_priors, verbose=verbose,
+                                            options=options, mapper=mapper, notes=timer.data,
+                                            hold_focal=auto)
+            return model
 
-        rec = map_once(mapper_options)
+        rec = camera_models.map_and_refine(map_once, mapper_options, timer, refine_lens=auto)
         if rec is not None and auto:
-            held = timer.data["mapping_focal"]["held"]
-            with timer.timed("camera_model"):
-                rec, decision = camera_models.refine(rec, focal_held=held)
-            chosen = any(k.split(".")[-1] == "ba_refine_focal_length" for k in mapper_options or {})
-            if "warning" in decision and not chosen:
-                # the EXIF focal is off by more than an EXIF focal should be: map as COLMAP
-                # does, refining it from the start (caliterra with its prior at 0.8x: 0.94 px
-                # held, 0.75 px refined; docs/results.md "Speed")
-                logger.warning("warning: the lens refinement moved the EXIF focal by %+.0f %%: "
-                               "mapping again with the focal refined",
-                               100 * decision["focal_change"])
-                seconds = timer.timings["map"] + timer.timings["camera_model"]
-                rec = map_once({**(mapper_options or {}), "ba_refine_focal_length": True})
-                timer.add("map", seconds)  # the first try counts in the stage's time
-                timer.data["mapping_focal"] = {
-                    "held": False, "reason": "the lens refinement moved the EXIF focal of the "
-                    "first try beyond 10 %: mapped again with the focal refined",
-                    "first_try": decision}
-                if rec is not None:
-                    with timer.timed("camera_model"):
-                        rec, decision = camera_models.refine(rec)
-            if rec is not None:
-                mapping.write_model(rec, model_dir)
-                timer.data["camera_model"] = decision
-                logger.info("[camera] %s kept: %s", decision["kept"], decision["reason"])
+            mapping.write_model(rec, model_dir)  # the refined lens
         timer.data.pop("focal_vs_prior", None)
         timer.data.pop("warnings", None)
         if rec is not None:
