@@ -335,14 +335,13 @@ def test_a_very_large_jpeg_is_decoded_reduced_with_bounded_memory(tmp_path):
 
 # The real CLI, with each HDF5 item write slowed down so a signal lands part-way through.
 SLOW_CLI = r"""
-import os, sys, time
+import sys, time
 from drkf_sfm.features import h5io
 from drkf_sfm.cli import main
 fn = "write_features" if sys.argv[1] == "extract" else "write_matches"
 real = getattr(h5io, fn)
-delay = float(os.environ["SLOW_WRITE_S"])
 def slow(*args, **kwargs):
-    time.sleep(delay)
+    time.sleep(0.08)
     real(*args, **kwargs)
     print("wrote", flush=True)
 setattr(h5io, fn, slow)
@@ -350,11 +349,9 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-def _start_slow(argv: list, delay: float = 0.08) -> subprocess.Popen:
-    """The CLI with ``delay`` seconds before each item it writes."""
+def _start_slow(argv: list) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", SLOW_CLI, *map(str, argv)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "SLOW_WRITE_S": str(delay)})
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _wait_items(proc: subprocess.Popen, n: int) -> None:
@@ -404,9 +401,7 @@ def test_sigkill_extract_and_match_then_resume_equals_an_uninterrupted_run(strip
 def test_ctrl_c_stops_cleanly_and_a_second_writer_is_refused(strip_dir, tmp_path, capsys):
     out = tmp_path / "f.h5"
     cli.build_parser()  # import the extractors (torch) now, not while the slow run finishes
-    # 1 s per item: the second run below must end before the first does (on a fresh CI
-    # machine it took longer than the 0.5 s that 0.08 s per item left)
-    proc = _start_slow(["extract", strip_dir, "-o", out, *SIFT], delay=1.0)
+    proc = _start_slow(["extract", strip_dir, "-o", out, *SIFT])
     try:
         _wait_items(proc, 2)
         # Same file, second run: HDF5's lock turns it away with a one-line message.
