@@ -335,9 +335,12 @@ def test_a_very_large_jpeg_is_decoded_reduced_with_bounded_memory(tmp_path):
 
 # The real CLI, with each HDF5 item write slowed down so a signal lands part-way through.
 SLOW_CLI = r"""
-import sys, time
+import signal, sys, time
 from drkf_sfm.features import h5io
 from drkf_sfm.cli import main
+# Ctrl-C as in a terminal, also when the test runner was started in the background (which
+# ignores SIGINT, and Python then installs no KeyboardInterrupt handler in its children)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 fn = "write_features" if sys.argv[1] == "extract" else "write_matches"
 real = getattr(h5io, fn)
 def slow(*args, **kwargs):
