@@ -68,6 +68,16 @@ def test_mapper_option_values_as_a_user_types_them():
     with pytest.raises(UserError, match=r"init_min_num_inliers='many': expects a int") as e:
         set_options(pycolmap.IncrementalPipelineOptions(), {"mapper.init_min_num_inliers": "many"})
     assert len(str(e.value)) < 200  # not pybind11's dump of every option
+    # the hierarchical mapper keeps its clusters' incremental settings one level down
+    from drkf_sfm.sfm.mapping import hierarchical_options
+
+    h = pycolmap.HierarchicalPipelineOptions()
+    routed = hierarchical_options(h, {"ba_refine_focal_length": True, "num_workers": 2,
+                                      "clustering_options.leaf_max_num_images": 8})
+    assert routed == {"incremental_options.ba_refine_focal_length": True, "num_workers": 2,
+                      "clustering_options.leaf_max_num_images": 8}
+    set_options(h, routed, "pycolmap.HierarchicalPipelineOptions")
+    assert h.incremental_options.ba_refine_focal_length is True
 
 
 def test_a_mapper_without_callbacks_shows_it_is_alive(monkeypatch, capsys, tmp_path):
@@ -126,3 +136,25 @@ def test_focal_held_at_its_exif_prior_while_mapping(survey, tmp_path):
         prior.has_prior_focal_length = False
         db.update_camera(prior)
     assert not mapping.holds_focal(guess, use_priors=True)
+
+
+def test_a_degenerate_lens_trial_is_no_evidence_against_the_exif_focal(survey, tmp_path):
+    """On this small flat block the OPENCV trial is degenerate (fx/fy far from 1): that must
+    not count as a wrong EXIF focal. The focal, exact here, stays held; no second mapping
+    (which once slid the focal to 0.58x)."""
+    from drkf_sfm.sfm import exif
+
+    database = survey["out"] / "database.db"
+    if not database.is_file():  # this test run alone
+        reconstruct.run(survey["images"], survey["out"], **SETTINGS)
+    names = sorted(p.name for p in survey["images"].iterdir())
+    gps = {n: exif.read_gps(survey["images"] / n) for n in names}
+    rec = reconstruct.map_and_register(database, survey["images"], tmp_path / "out", gps,
+                                       camera_model="auto")
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["mapping_focal"]["held"] is True and "first_try" not in report["mapping_focal"]
+    assert "warning" not in report["camera_model"]
+    ratio = report["focal_vs_prior"]["1"]["ratio"]
+    assert abs(ratio - 1) < 0.1, report["focal_vs_prior"]
+    assert rec.num_reg_images() == len(names)
+    assert pose_errors(rec, survey["truth"])["position_rel_altitude"]["median"] < 0.01

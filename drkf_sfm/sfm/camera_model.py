@@ -113,7 +113,9 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
         if why:
             decision["reason"] = f"camera {cid}: {why}, not a plausible lens"
             change = cam.mean_focal_length() / old[cid].mean_focal_length() - 1
-            if focal_held and abs(change) > limit:
+            # evidence against the EXIF focal only from an otherwise plausible lens: a
+            # degenerate trial (fx/fy or distortion off, as on a small flat block) says nothing
+            if focal_held and after <= before and insane(old[cid], cam, float("inf")) is None:
                 decision["focal_change"] = round(change, 4)
                 decision["warning"] = (
                     f"camera {cid}: mapped at its EXIF focal of {old[cid].mean_focal_length():.0f}"

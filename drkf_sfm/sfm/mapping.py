@@ -166,9 +166,21 @@ def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: 
     inc.random_seed, inc.num_threads = random_seed, num_threads
     inc.use_prior_position = inc.use_robust_loss_on_prior_position = use_priors
     set_options(inc, incremental_defaults(fixed_focal))
-    set_options(pipeline, options, "pycolmap.HierarchicalPipelineOptions")
+    set_options(pipeline, hierarchical_options(pipeline, options),
+                "pycolmap.HierarchicalPipelineOptions")
     return _one_run("hierarchical", pycolmap.hierarchical_mapping, database_path, image_dir, work,
                     pipeline)
+
+
+def hierarchical_options(pipeline: Any, options: Mapping[str, Any]) -> dict[str, Any]:
+    """``options`` with the names of its clusters' incremental settings (e.g.
+    ``ba_refine_focal_length``) under ``incremental_options.``, where pycolmap keeps them."""
+    def route(key: str) -> str:
+        head = key.split(".")[0]
+        if not hasattr(pipeline, head) and hasattr(pipeline.incremental_options, head):
+            return f"incremental_options.{key}"
+        return key
+    return {route(k): v for k, v in options.items()}
 
 
 HEARTBEAT_S = 5.0  # how often the bar of a mapper without callbacks redraws its elapsed time
