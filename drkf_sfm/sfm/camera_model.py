@@ -19,6 +19,8 @@ from typing import Any, Callable, Mapping
 
 import pycolmap
 
+from .mapping import FOCAL_OPTION, user_focal_choice
+
 logger = logging.getLogger(__name__)
 
 AUTO = "auto"
@@ -131,9 +133,6 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
     return trial, decision
 
 
-FOCAL_OPTION = "ba_refine_focal_length"
-
-
 def map_and_refine(map_once: Callable[[Mapping[str, Any] | None], pycolmap.Reconstruction | None],
                    options: Mapping[str, Any] | None, stages: Any, refine_lens: bool = True
                    ) -> pycolmap.Reconstruction | None:
@@ -144,34 +143,29 @@ def map_and_refine(map_once: Callable[[Mapping[str, Any] | None], pycolmap.Recon
     0.8x: 0.94 px held, 0.75 px refined; docs/results.md "Speed"). The decision goes to
     ``stages.data["camera_model"]``; the first try's time counts in the map stage's."""
     options = dict(options or {})
-    chosen = any(k.split(".")[-1] == FOCAL_OPTION for k in options)  # the user's own choice
+    chosen = user_focal_choice(options) is not None  # never overridden
+
+    def again(why: str, seconds: float, **note: Any) -> pycolmap.Reconstruction | None:
+        logger.warning("warning: %s: mapping again with the focal refined", why)
+        rec = map_once({**options, FOCAL_OPTION: True})
+        stages.add("map", seconds)
+        stages.data["mapping_focal"] = {"held": False, "reason": f"{why}: mapped again with "
+                                        "the focal refined", **note}
+        return rec
+
     rec = map_once(options)
     if not refine_lens:
         return rec
-    retry = {**options, FOCAL_OPTION: True}
     if rec is None and stages.data["mapping_focal"]["held"] and not chosen:
-        logger.warning("warning: no model with the focal held at its EXIF prior; mapping "
-                       "again with the focal refined")
-        seconds = stages.timings["map"]
-        rec = map_once(retry)
-        stages.add("map", seconds)
-        stages.data["mapping_focal"] = {
-            "held": False, "reason": "no model with the focal held at its EXIF prior: mapped "
-            "again with the focal refined"}
+        rec = again("no model with the focal held at its EXIF prior", stages.timings["map"])
     if rec is None:
         return None
     with stages.timed("camera_model"):
         rec, decision = refine(rec, focal_held=stages.data["mapping_focal"]["held"])
     if "warning" in decision and not chosen:
-        logger.warning("warning: the lens refinement moved the EXIF focal by %+.0f %%: mapping "
-                       "again with the focal refined", 100 * decision["focal_change"])
-        seconds = stages.timings["map"] + stages.timings["camera_model"]
-        rec = map_once(retry)
-        stages.add("map", seconds)
-        stages.data["mapping_focal"] = {
-            "held": False, "reason": "the lens refinement moved the EXIF focal of the first try "
-            f"beyond {MAX_HELD_FOCAL_CHANGE:.0%}: mapped again with the focal refined",
-            "first_try": decision}
+        rec = again(f"the lens refinement moved the EXIF focal by {decision['focal_change']:+.0%}"
+                    f", beyond {MAX_HELD_FOCAL_CHANGE:.0%}",
+                    stages.timings["map"] + stages.timings["camera_model"], first_try=decision)
         if rec is None:
             return None
         with stages.timed("camera_model"):

@@ -43,7 +43,15 @@ DEFAULT_INCREMENTAL = {"mapper.ba_global_ignore_redundant_points3D": True,
 # 2,000-photo simulated block slide to 0.26x its focal. With the focal held, 1e-5 is safe: that
 # block maps in 490 s instead of 628 with smaller pose errors against the truth, also from a
 # prior 4 % off, and caliterra in half the time (docs/results.md, "Speed").
-FIXED_FOCAL = {"ba_refine_focal_length": False, "ba_global_function_tolerance": 1e-5}
+FOCAL_OPTION = "ba_refine_focal_length"
+FIXED_FOCAL = {FOCAL_OPTION: False, "ba_global_function_tolerance": 1e-5}
+
+
+def user_focal_choice(options: Mapping[str, Any] | None) -> tuple[str, Any] | None:
+    """(name, value) of the user's own ``ba_refine_focal_length`` among mapper ``options``
+    (also ``incremental_options.*`` of the hierarchical mapper), None if they set none."""
+    return next(((k, v) for k, v in (options or {}).items()
+                 if k.split(".")[-1] == FOCAL_OPTION), None)
 
 
 def holds_focal(database_path: str | Path, use_priors: bool) -> bool:
@@ -246,8 +254,8 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     use_priors = use_priors and database_has_priors(database_path)
     with pycolmap.Database.open(str(database_path)) as db:
         num_images = db.num_images()
-    freed = any(k.split(".")[-1] == "ba_refine_focal_length" and v
-                for k, v in (options or {}).items())  # the user's choice: COLMAP's defaults
+    choice = user_focal_choice(options)
+    freed = choice is not None and bool(choice[1])  # the user's choice: COLMAP's defaults
     # the global mapper takes no priors, so nothing holds its scale against a held focal
     fixed_focal = (hold_focal and not freed and mapper != "global"
                    and holds_focal(database_path, use_priors))
@@ -310,9 +318,10 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
 def _focal_note(fixed: bool, use_priors: bool, mapper: str, options: Mapping[str, Any],
                 hold: bool) -> dict[str, Any]:
     """report.json's ``mapping_focal``: whether the focal stayed at its EXIF prior, and why."""
-    for key, value in options.items():  # incremental_options.* for the hierarchical mapper
-        if key.split(".")[-1] == "ba_refine_focal_length":
-            return {"held": not value, "reason": f"mapper option {key}={value}"}
+    choice = user_focal_choice(options)
+    if choice is not None:
+        key, value = choice
+        return {"held": not value, "reason": f"mapper option {key}={value}"}
     if fixed:
         why = "GPS priors and an EXIF focal on every camera; the lens refinement frees it"
     elif mapper == "global":
