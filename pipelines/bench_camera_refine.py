@@ -5,7 +5,9 @@ model: time, reprojection error and lens per Ceres stopping rule.
 
 Each variant starts from the same model (``camera_model.refine``'s trial: every camera turned
 into OPENCV with f, cx, cy and k1 carried over) and runs ``pycolmap.bundle_adjustment`` with
-the solver settings named below (Ceres' ``solver_options``); the table gives wall time, the
+the solver settings named below (Ceres' ``solver_options``), all terms at once, or
+``two-step``: ``camera_model.adjust_lens`` (the focal fixed first, then freed), as ``refine``
+does since the focal slid on flat blocks; the table gives wall time, the
 final reprojection error, fx, fy and k1 of the first camera and what ``camera_model.insane``
 says of that lens (the check ``reconstruct`` applies before keeping it). Nothing is written.
 """
@@ -18,7 +20,7 @@ import time
 import drkf_sfm  # noqa: F401  (before pycolmap: see drkf_sfm/_zlib.py)
 import pycolmap
 
-from drkf_sfm.sfm.camera_model import REFINED_MODEL, convert, insane
+from drkf_sfm.sfm.camera_model import REFINED_MODEL, adjust_lens, convert, insane
 from drkf_sfm.sfm.database import set_colmap_verbosity
 
 VARIANTS = {
@@ -26,6 +28,7 @@ VARIANTS = {
     "ftol-1e-6": {"function_tolerance": 1e-6},
     "ftol-1e-5": {"function_tolerance": 1e-5},
     "iter-30": {"max_num_iterations": 30},
+    "two-step": None,  # camera_model.adjust_lens
 }
 
 
@@ -44,12 +47,15 @@ def main() -> None:
         trial = pycolmap.Reconstruction(rec)
         for cid, cam in rec.cameras.items():
             trial.cameras[cid] = convert(cam, REFINED_MODEL)
-        opts = pycolmap.BundleAdjustmentOptions()
-        opts.print_summary = False
-        for key, value in VARIANTS[name].items():
-            setattr(opts.ceres.solver_options, key, value)
         t0 = time.perf_counter()
-        pycolmap.bundle_adjustment(trial, opts)
+        if VARIANTS[name] is None:
+            adjust_lens(trial)
+        else:
+            opts = pycolmap.BundleAdjustmentOptions()
+            opts.print_summary = False
+            for key, value in VARIANTS[name].items():
+                setattr(opts.ceres.solver_options, key, value)
+            pycolmap.bundle_adjustment(trial, opts)
         wall = time.perf_counter() - t0
         cid, cam = next(iter(trial.cameras.items()))
         p = dict(zip(cam.params_info.split(", "), cam.params))

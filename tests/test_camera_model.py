@@ -57,9 +57,7 @@ def test_refine_a_real_model(caliterra_recon):
     full = pycolmap.Reconstruction(simple)
     for cid, cam in simple.cameras.items():
         full.cameras[cid] = camera_model.convert(cam, "OPENCV")
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.print_summary = False
-    pycolmap.bundle_adjustment(full, opts)
+    camera_model.adjust_lens(full, function_tolerance=0.0)
     tried = decision["reprojection_error_px"]["OPENCV"]
     assert abs(full.compute_mean_reprojection_error() - tried) < 2e-3
 
@@ -157,3 +155,51 @@ def test_no_model_with_the_focal_held_is_mapped_again_refined(tmp_path):
     calls.clear()
     assert camera_model.map_and_refine(map_once, {"ba_refine_focal_length": False}, stages) is None
     assert calls == [{"ba_refine_focal_length": False}]
+
+
+@pytest.fixture(scope="module")
+def flat_block(tmp_path_factory):
+    """40 simulated nadir photos of gently rolling ground, distortion-free (PINHOLE), mapped
+    with the focal held at its exact EXIF prior."""
+    from drkf_sfm.sfm import mapping, reconstruct
+    from drkf_sfm.sim import SimConf, simulate
+
+    root = tmp_path_factory.mktemp("flat")
+    truth = simulate(SimConf(photos=40, texture="procedural", seed=5), root / "survey",
+                     progress=False)
+    images = root / "survey" / "images"
+    reconstruct.run(images, root / "out", features="sift", max_keypoints=1024, resize_max=640,
+                    num_neighbors=8, camera_model="PINHOLE", device="cpu")
+    rec = mapping.run_mapping(root / "out" / "database.db", images, root / "held" / "sparse" / "0",
+                              hold_focal=True)
+    assert rec.num_reg_images() == 40
+    return rec, truth
+
+
+def test_an_unneeded_lens_is_not_kept_and_the_focal_does_not_slide(flat_block):
+    """On a flat block OPENCV's terms trade against the focal: adjusted all at once the exact
+    focal slides by several per cent for no lower error. The lens is fitted with the focal
+    fixed first (``adjust_lens``), and kept only when it pays for itself (``MIN_LENS_GAIN``)."""
+    from drkf_sfm.sim import pose_errors
+
+    rec, truth = flat_block
+    prior = rec.cameras[1].mean_focal_length()
+    one = pycolmap.Reconstruction(rec)  # the refinement until now: one adjustment of everything
+    one.cameras[1] = camera_model.convert(rec.cameras[1], "OPENCV")
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.print_summary = False
+    opts.ceres.solver_options.function_tolerance = camera_model.FUNCTION_TOLERANCE
+    pycolmap.bundle_adjustment(one, opts)
+    assert abs(one.cameras[1].mean_focal_length() / prior - 1) > 0.02  # the hazard is real here
+    two = pycolmap.Reconstruction(rec)
+    two.cameras[1] = camera_model.convert(rec.cameras[1], "OPENCV")
+    camera_model.adjust_lens(two)
+    assert abs(two.cameras[1].mean_focal_length() / prior - 1) < 0.005
+    assert abs(two.compute_mean_reprojection_error() - one.compute_mean_reprojection_error()) < 1e-3
+
+    kept, decision = camera_model.refine(rec, focal_held=True)
+    errs = decision["reprojection_error_px"]
+    assert errs["OPENCV"] > errs["PINHOLE"] * (1 - camera_model.MIN_LENS_GAIN)
+    assert decision["kept"] == "PINHOLE", decision
+    assert kept.cameras[1].mean_focal_length() == prior
+    assert pose_errors(kept, truth)["position_rel_altitude"]["median"] < 0.002

@@ -34,6 +34,12 @@ MAX_FOCAL_CHANGE = 0.05  # relative to the SIMPLE_RADIAL focal
 # When the mapper held the focal at its EXIF prior (``mapping.FIXED_FOCAL``) the refinement is
 # the first adjustment to free it, so it may move as far as an EXIF focal can be off
 MAX_HELD_FOCAL_CHANGE = 0.10
+# OPENCV's extra terms must lower the reprojection error by this fraction, against the model
+# adjusted as mapped (``adjust_poses``), to be kept: on simulated distortion-free blocks (100
+# to 1,000 photos) they buy nothing, and an unneeded distortion fit, adjusted without the GPS
+# priors, bends a flat block (100 photos: rotations 0.04 -> 0.72 degrees); on caliterra and
+# seneca the lens buys 9.6 % and 4.4 % (docs/results.md, "Camera refinement").
+MIN_LENS_GAIN = 0.01
 MAX_RADIAL = 0.5  # |k1|, |k2| of a survey lens at normalised image coordinates
 MAX_TANGENTIAL = 0.01  # |p1|, |p2|
 # Stop the refinement when an iteration lowers the cost by less than this fraction. Ceres'
@@ -84,12 +90,45 @@ def insane(before: pycolmap.Camera, after: pycolmap.Camera,
     return None
 
 
+def _options(function_tolerance: float) -> pycolmap.BundleAdjustmentOptions:
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.print_summary = False
+    opts.ceres.solver_options.function_tolerance = function_tolerance
+    return opts
+
+
+def adjust_poses(rec: pycolmap.Reconstruction) -> None:
+    """Bundle-adjust poses and points of ``rec`` in place, every camera as it is: the model as
+    mapped, adjusted as a whole (a hierarchical merge never was), so that the lens trial is
+    judged against it and not credited with the joint adjustment."""
+    opts = _options(FUNCTION_TOLERANCE)
+    opts.refine_focal_length = opts.refine_extra_params = opts.refine_principal_point = False
+    pycolmap.bundle_adjustment(rec, opts)
+
+
+def adjust_lens(trial: pycolmap.Reconstruction,
+                function_tolerance: float = FUNCTION_TOLERANCE) -> None:
+    """Bundle-adjust ``trial`` in place in two steps: every term but the focal lengths, then
+    everything. In one step, over flat ground, the focal slides along the valley where it
+    trades against depth and the new distortion terms: a 500-photo simulated block at its
+    exact EXIF focal came out at 1.08x, its ground 8 m too far, at the same error (0.2293 px).
+    With the distortion fitted first the focal stays where the images put it (there: exact);
+    on caliterra both end at the same lens (docs/results.md, "Camera refinement")."""
+    opts = _options(function_tolerance)
+    opts.refine_focal_length = False
+    pycolmap.bundle_adjustment(trial, opts)
+    opts.refine_focal_length = True
+    pycolmap.bundle_adjustment(trial, opts)
+
+
 def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held: bool = False
            ) -> tuple[pycolmap.Reconstruction, dict[str, Any]]:
-    """``rec`` bundle-adjusted under ``model`` if that is well constrained, sane and no worse;
-    else ``rec`` itself. Returns (model to keep, decision for report.json). ``focal_held``:
-    the mapper kept the focal at its EXIF prior (the focal may move ``MAX_HELD_FOCAL_CHANGE``);
-    when the refinement wants more, the decision carries a ``warning``."""
+    """``rec`` bundle-adjusted under ``model`` if that is well constrained, sane and lowers
+    the error by ``MIN_LENS_GAIN``; else ``rec`` adjusted as mapped (``adjust_poses``), or
+    ``rec`` itself when too small to refine. Returns (model to keep, decision for
+    report.json). ``focal_held``: the mapper kept the focal at its EXIF prior (the focal may
+    move ``MAX_HELD_FOCAL_CHANGE``); when a lens that pays for itself wants more, the decision
+    carries a ``warning``."""
     # the database's model (SIMPLE_RADIAL under --camera-model auto; `map` takes any)
     mapped = "/".join(sorted({cam.model.name for cam in rec.cameras.values()})) or MAPPING_MODEL
     decision: dict[str, Any] = {"mapped_with": mapped, "tried": model, "kept": mapped}
@@ -98,16 +137,18 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
         decision["reason"] = (f"{n_img} registered photos and {n_pts} points are too few to "
                               f"constrain {model}'s lens terms (needs {MIN_IMAGES} and {MIN_POINTS})")
         return rec, decision
+    as_mapped = rec.compute_mean_reprojection_error()
+    rec = pycolmap.Reconstruction(rec)
+    adjust_poses(rec)
     before = rec.compute_mean_reprojection_error()
     trial = pycolmap.Reconstruction(rec)
     old = {cid: cam for cid, cam in rec.cameras.items()}
     for cid, cam in old.items():
         trial.cameras[cid] = convert(cam, model)
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.print_summary = False
-    opts.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE
-    pycolmap.bundle_adjustment(trial, opts)
+    adjust_lens(trial)
     after = trial.compute_mean_reprojection_error()
+    gain = 1 - after / before
+    decision["as_mapped_px"] = round(as_mapped, 4)
     decision.update(reprojection_error_px={mapped: round(before, 4), model: round(after, 4)})
     limit = MAX_HELD_FOCAL_CHANGE if focal_held else MAX_FOCAL_CHANGE
     for cid, cam in trial.cameras.items():
@@ -117,7 +158,8 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
             change = cam.mean_focal_length() / old[cid].mean_focal_length() - 1
             # evidence against the EXIF focal only from an otherwise plausible lens: a
             # degenerate trial (fx/fy or distortion off, as on a small flat block) says nothing
-            if focal_held and after <= before and insane(old[cid], cam, float("inf")) is None:
+            if (focal_held and gain >= MIN_LENS_GAIN
+                    and insane(old[cid], cam, float("inf")) is None):
                 decision["focal_change"] = round(change, 4)
                 decision["warning"] = (
                     f"camera {cid}: mapped at its EXIF focal of {old[cid].mean_focal_length():.0f}"
@@ -127,6 +169,11 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
             return rec, decision
     if not after <= before or trial.num_reg_images() < n_img:
         decision["reason"] = f"{model} did not lower the reprojection error ({before:.3f} -> {after:.3f} px)"
+        return rec, decision
+    if gain < MIN_LENS_GAIN:
+        decision["reason"] = (f"{model} lowered the reprojection error by {gain:.1%} only "
+                              f"({before:.3f} -> {after:.3f} px; needs {MIN_LENS_GAIN:.0%}): "
+                              "its extra lens terms would fit noise")
         return rec, decision
     decision.update(kept=model, reason=f"well constrained and sane; reprojection error "
                                        f"{before:.3f} -> {after:.3f} px")
