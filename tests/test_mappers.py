@@ -158,3 +158,45 @@ def test_a_degenerate_lens_trial_is_no_evidence_against_the_exif_focal(survey, t
     assert abs(ratio - 1) < 0.1, report["focal_vs_prior"]
     assert rec.num_reg_images() == len(names)
     assert pose_errors(rec, survey["truth"])["position_rel_altitude"]["median"] < 0.01
+
+
+def test_auto_mapper_chooses_by_size_and_held_focal():
+    from drkf_sfm.sfm.mapping import HIERARCHICAL_ABOVE, choose_mapper
+
+    n = HIERARCHICAL_ABOVE
+    assert choose_mapper("auto", n, focal_held=True)[0] == "incremental"
+    assert choose_mapper("auto", n + 1, focal_held=True)[0] == "hierarchical"
+    # free focals drift apart between clusters: a large survey without a held focal stays incremental
+    assert choose_mapper("auto", n + 1, focal_held=False)[0] == "incremental"
+    assert choose_mapper("global", 5, focal_held=True) == ("global", "chosen by the user")
+    with pytest.raises(UserError, match="mapper must be one of auto"):
+        choose_mapper("magic", 5, focal_held=True)
+
+
+def test_auto_maps_a_large_survey_hierarchically_with_the_focal_held(survey, tmp_path,
+                                                                     monkeypatch):
+    """The 12-photo survey stands in for a large one (the size rule lowered to 8 photos): auto
+    runs the hierarchical mapper with the focal held and recovers the true poses; with the
+    focal freed by the user it runs incremental, and report.json says which ran and why."""
+    from drkf_sfm.sfm import exif, mapping
+
+    monkeypatch.setattr(mapping, "HIERARCHICAL_ABOVE", 8)
+    database = survey["out"] / "database.db"
+    if not database.is_file():  # this test run alone
+        reconstruct.run(survey["images"], survey["out"], **SETTINGS)
+    names = sorted(p.name for p in survey["images"].iterdir())
+    gps = {n: exif.read_gps(survey["images"] / n) for n in names}
+    rec = reconstruct.map_and_register(database, survey["images"], tmp_path / "held", gps,
+                                       camera_model="auto",
+                                       mapper_options=MAPPER_OPTIONS["hierarchical"])
+    report = json.loads((tmp_path / "held" / "report.json").read_text())
+    assert report["mapper"]["ran"] == "hierarchical", report["mapper"]
+    assert report["mapping_focal"]["held"] is True
+    assert rec.num_reg_images() == len(names)
+    assert pose_errors(rec, survey["truth"])["position_rel_altitude"]["median"] < 0.01
+    reconstruct.map_and_register(database, survey["images"], tmp_path / "free", gps,
+                                 camera_model="auto",
+                                 mapper_options={"ba_refine_focal_length": True})
+    report = json.loads((tmp_path / "free" / "report.json").read_text())
+    assert report["mapper"]["ran"] == "incremental", report["mapper"]
+    assert "not held" in report["mapper"]["reason"]

@@ -6,6 +6,7 @@ import shutil
 
 import numpy as np
 import pycolmap
+import pytest
 
 from drkf_sfm.sfm import exif, mapping, reconstruct, rescue
 
@@ -32,20 +33,24 @@ def _starve(database, name: str, keep_pairs: int = 3, keep_matches: int = 14) ->
                 db.delete_two_view_geometry(i1, i2)
 
 
-def test_second_pass_registers_a_photo_with_few_matches(caliterra_recon, tmp_path):
+@pytest.mark.parametrize("mapper", ["incremental", "hierarchical"])
+def test_second_pass_registers_a_photo_with_few_matches(caliterra_recon, tmp_path, mapper):
     database = tmp_path / "database.db"
     shutil.copy(caliterra_recon["out"] / "database.db", database)
     starved = CALITERRA_SUBSET[-1]
     _starve(database, starved)
 
     first = mapping.run_mapping(database, caliterra_recon["images"], tmp_path / "a" / "sparse" / "0",
-                                rescue=False)
+                                rescue=False, mapper=mapper)
     assert first is not None and first.num_reg_images() == len(CALITERRA_SUBSET) - 1
     assert starved not in {im.name for im in first.images.values() if im.has_pose}
 
     notes = {}
+    # the incremental second pass takes the clusters' settings, not the clustering's
+    options = ({"clustering_options.leaf_max_num_images": 500, "mapper.max_reg_trials": 6}
+               if mapper == "hierarchical" else None)
     second = mapping.run_mapping(database, caliterra_recon["images"], tmp_path / "b" / "sparse" / "0",
-                                 notes=notes)
+                                 notes=notes, mapper=mapper, options=options)
     assert {im.name for im in second.images.values() if im.has_pose} == set(CALITERRA_SUBSET)
     decision = notes["rescue"]
     assert decision["kept"] == "second", decision

@@ -170,7 +170,8 @@ def run_peer(image_dir: Path, folder: Path, extract_dir: Path, names: Sequence[s
         else:
             # same mapper settings as ours (2 threads, seed 0, largest model), no priors
             rec = state.run("map", lambda: mapping.run_mapping(
-                db, image_dir, model_dir, use_priors=False, random_seed=0, num_threads=2),
+                db, image_dir, model_dir, use_priors=False, random_seed=0, num_threads=2,
+                mapper="incremental"),
                 "incremental mapping, no priors")
             set_colmap_verbosity(False)
             if rec is None:
