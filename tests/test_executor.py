@@ -1,5 +1,6 @@
-"""Distributed executor: a 2-worker local Dask cluster writes the same bytes as the local run,
-a killed worker's shard is redone, and resume works. Skipped without Dask (CI: .[test])."""
+"""Distributed executor: a 2-worker local Dask or Ray cluster writes the same bytes as the local
+run, a killed worker's shard is redone, and resume works. Each engine is skipped when it is not
+installed (CI: .[test])."""
 
 from __future__ import annotations
 
@@ -41,23 +42,23 @@ def local_run(tmp_path_factory):
     return root, images
 
 
-@pytest.fixture(scope="module")
-def dask_executor():
-    pytest.importorskip("dask.distributed")
-    with get_executor("dask", workers=2) as ex:
+@pytest.fixture(scope="module", params=["dask", "ray"])
+def cluster(request):
+    pytest.importorskip({"dask": "dask.distributed", "ray": "ray"}[request.param])
+    with get_executor(request.param, workers=2) as ex:
         yield ex
 
 
-def test_dask_run_equals_local_run_byte_for_byte(local_run, dask_executor, tmp_path):
+def test_cluster_run_equals_local_run_byte_for_byte(local_run, cluster, tmp_path):
     root, images = local_run
-    extract.main("sift", images, tmp_path / "features.h5", executor=dask_executor, **FEATURES)
+    extract.main("sift", images, tmp_path / "features.h5", executor=cluster, **FEATURES)
     assert (tmp_path / "features.h5").read_bytes() == (root / "features.h5").read_bytes()
     match.main("mutual-nn", root / "pairs.txt", tmp_path / "features.h5",
-               tmp_path / "matches.h5", device="cpu", executor=dask_executor)
+               tmp_path / "matches.h5", device="cpu", executor=cluster)
     assert (tmp_path / "matches.h5").read_bytes() == (root / "matches.h5").read_bytes()
 
 
-def test_killed_worker_shard_is_redone_and_resume_works(local_run, dask_executor, tmp_path,
+def test_killed_worker_shard_is_redone_and_resume_works(local_run, cluster, tmp_path,
                                                         monkeypatch):
     from drkf_sfm.executor import tasks
 
@@ -71,13 +72,13 @@ def test_killed_worker_shard_is_redone_and_resume_works(local_run, dask_executor
     def write_then_kill(*args, **kwargs):
         write(*args, **kwargs)
         if not killed:  # shards are in flight on both workers: kill one mid-run
-            pid = sorted(dask_executor.worker_pids().values())[0]
+            pid = sorted(cluster.worker_pids().values())[0]
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)
 
     monkeypatch.setattr(h5io, "write_features", write_then_kill)
     extract.main("sift", images, tmp_path / "features.h5", image_list=names,
-                 executor=dask_executor, **FEATURES)
+                 executor=cluster, **FEATURES)
     assert killed
     assert h5io.list_names(tmp_path / "features.h5") == names
     for n in names:

@@ -181,6 +181,15 @@ class RayExecutor(Executor):
     def gather(self, handle: Any) -> Any:
         return self.ray.get(handle)
 
+    def worker_pids(self) -> dict[str, int]:
+        """The task workers of a local cluster this executor started: children of its raylet
+        (a child of this process) named ``ray::IDLE`` or ``ray::<task>``, not its agents."""
+        import psutil  # a dependency of Ray
+
+        return {f"{p.name()}-{p.pid}": p.pid for raylet in psutil.Process().children(recursive=True)
+                if raylet.name() == "raylet" for p in raylet.children()
+                if p.name().startswith("ray::") and not p.name().endswith("Agent")}
+
     def close(self) -> None:
         if self.owned:
             self.ray.shutdown()
