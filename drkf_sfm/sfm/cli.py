@@ -7,12 +7,9 @@ from pathlib import Path
 
 from ..errors import UserError
 from .database import CAMERA_MODELS, CAMERA_MODES, DEFAULT_GPS_STD
-from .mapping import HIERARCHICAL_ABOVE, MAPPER_CHOICES
+from .mapping import MAPPERS
 
 DEFAULT_FEATURES = "drkf"
-MAPPER_HELP = (f"pycolmap mapper: auto (default: hierarchical above {HIERARCHICAL_ABOVE} photos "
-               "with the focal held at its EXIF prior, else incremental), incremental, global "
-               "(GLOMAP) or hierarchical (clusters mapped incrementally, then merged)")
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -57,7 +54,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-keypoints", type=int, default=4096)
     p.add_argument("--resize-max", type=int, default=1600)
     p.add_argument("--device", default="auto")
-    p.add_argument("--mapper", choices=MAPPER_CHOICES, default="auto", help=MAPPER_HELP)
+    p.add_argument("--mapper", choices=MAPPERS, default="incremental",
+                   help="pycolmap mapper: incremental (default), global (GLOMAP) or "
+                        "hierarchical (clusters mapped incrementally, then merged)")
     p.add_argument("--mapper-option", action="append", default=[], metavar="NAME=VALUE",
                    help="a field of the mapper's pycolmap options (IncrementalPipelineOptions, "
                         "GlobalPipelineOptions, HierarchicalPipelineOptions), e.g. "
@@ -92,7 +91,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
     p.add_argument("--no-priors", action="store_true",
                    help="ignore the database's pose priors in bundle adjustment")
-    p.add_argument("--mapper", choices=MAPPER_CHOICES, default="auto", help=MAPPER_HELP)
+    p.add_argument("--mapper", choices=MAPPERS, default="incremental",
+                   help="pycolmap mapper (default %(default)s)")
     p.add_argument("--mapper-option", action="append", default=[], metavar="NAME=VALUE",
                    help="a field of the mapper's pycolmap options, as for reconstruct")
     p.add_argument("--camera-model", choices=("auto", "keep"), default="auto",

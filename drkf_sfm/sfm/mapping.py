@@ -4,9 +4,8 @@ Three mappers, all pycolmap's own (``MAPPERS``): ``incremental`` (COLMAP's incre
 GPS position priors in bundle adjustment), ``global`` (GLOMAP: rotation averaging and global
 positioning, one bundle adjustment; pycolmap 4.2 takes no position priors there) and
 ``hierarchical`` (the scene cut into overlapping clusters mapped incrementally, with the
-priors, then merged). ``auto`` (the default) chooses between the first and the last by size
-(``choose_mapper``). Every model is geo-registered afterwards (``reconstruct``), so all three
-end in the same ENU frame.
+priors, then merged). Every model is geo-registered afterwards (``reconstruct``), so all
+three end in the same ENU frame.
 """
 
 from __future__ import annotations
@@ -29,16 +28,6 @@ logger = logging.getLogger(__name__)
 
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin")
 MAPPERS = ("incremental", "global", "hierarchical")
-AUTO = "auto"
-MAPPER_CHOICES = (AUTO, *MAPPERS)
-# --mapper auto: hierarchical above this many photos when the focal is held at its EXIF prior,
-# else incremental. Held, the clusters share one focal and merge cleanly: a 2,000-photo
-# simulated block mapped in 170 s instead of 490, 0.20 m median / 0.53 m worst from the truth
-# (incremental 0.41 / 1.51 m). With free focals each cluster drifts its own and the merge
-# left 46 of the 2,000 photos out at 3.5 px. At 500 photos and below hierarchical is a single
-# cluster (``leaf_max_num_images``), so incremental, with its second pass for left-out photos,
-# loses nothing there (docs/results.md, "Mappers").
-HIERARCHICAL_ABOVE = 1000
 # Global bundle adjustment on a subset of the points that still covers every image (COLMAP's
 # ba_global_ignore_redundant_points3D): about half the mapping time with priors, the same photos
 # and, after --camera-model auto's final full adjustment, the same error (docs/results.md,
@@ -142,23 +131,9 @@ class _Progress:
 
 
 def check_mapper(mapper: str) -> str:
-    if mapper not in MAPPER_CHOICES:
-        raise UserError(f"mapper must be one of {', '.join(MAPPER_CHOICES)}, not {mapper!r}")
+    if mapper not in MAPPERS:
+        raise UserError(f"mapper must be one of {', '.join(MAPPERS)}, not {mapper!r}")
     return mapper
-
-
-def choose_mapper(mapper: str, num_images: int, focal_held: bool) -> tuple[str, str]:
-    """The mapper to run for ``--mapper mapper`` and why: ``auto`` is hierarchical above
-    ``HIERARCHICAL_ABOVE`` photos with the focal held at its EXIF prior, else incremental."""
-    if mapper != AUTO:
-        return check_mapper(mapper), "chosen by the user"
-    if num_images <= HIERARCHICAL_ABOVE:
-        return "incremental", f"{num_images} photos, at most {HIERARCHICAL_ABOVE}"
-    if not focal_held:
-        return "incremental", (f"{num_images} photos, but the focal is not held at an EXIF "
-                               "prior (free focals drift apart between clusters)")
-    return "hierarchical", (f"{num_images} photos, over {HIERARCHICAL_ABOVE}, with the focal "
-                            "held at its EXIF prior")
 
 
 def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
@@ -263,11 +238,11 @@ RESCUED = ("incremental", "hierarchical")
 def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str | Path,
                 use_priors: bool = True, random_seed: int = 0, num_threads: int = 2,
                 verbose: bool = False, options: Mapping[str, Any] | None = None,
-                mapper: str = AUTO, rescue: bool = True,
+                mapper: str = "incremental", rescue: bool = True,
                 notes: dict[str, Any] | None = None, hold_focal: bool = False
                 ) -> pycolmap.Reconstruction | None:
-    """Map with ``mapper`` (``MAPPER_CHOICES``; ``auto``: ``choose_mapper``, its choice in
-    ``notes["mapper"]``); writes the largest model to ``model_dir`` and returns it.
+    """Map with ``mapper`` (``MAPPERS``); writes the largest model to ``model_dir`` and
+    returns it.
 
     ``options`` are set on the mapper's pycolmap options (Incremental-, Global- or
     HierarchicalPipelineOptions) by name
@@ -296,10 +271,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     # the global mapper takes no priors, so nothing holds its scale against a held focal
     fixed_focal = (hold_focal and not freed and mapper != "global"
                    and holds_focal(database_path, use_priors))
-    mapper, why = choose_mapper(mapper, num_images, fixed_focal)
-    logger.info("[map] %s mapper (%s)", mapper, why)
     if notes is not None:
-        notes["mapper"] = {"ran": mapper, "reason": why}
         notes["mapping_focal"] = _focal_note(fixed_focal, use_priors, mapper, options or {},
                                               hold_focal)
     models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,

@@ -61,7 +61,7 @@ class ReconstructConf:
     camera_mode: str = "per-camera"
     camera_model: str = "auto"  # or a COLMAP model of database.CAMERA_MODELS
     georef_vertical: str = "auto"
-    mapper: str = "auto"  # auto | incremental | global | hierarchical (mapping.MAPPER_CHOICES)
+    mapper: str = "incremental"  # incremental | global | hierarchical (mapping.MAPPERS)
     # passed on to the mapper's pycolmap options (e.g. {"min_num_matches": 10})
     mapper_options: dict = field(default_factory=dict)
     executor: str = "local"  # local | dask | ray: where extraction and matching compute
@@ -98,7 +98,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                      stages: Stages | None = None,
                      settings: Mapping[str, Any] | None = None,
                      mapper_options: Mapping[str, Any] | None = None,
-                     mapper: str = mapping.AUTO, camera_model: str | None = None
+                     mapper: str = "incremental", camera_model: str | None = None
                      ) -> pycolmap.Reconstruction | None:
     """Map (unless ``skip_mapping`` and a model exists), geo-register, write the report.
 
@@ -112,7 +112,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         rec: pycolmap.Reconstruction | None = pycolmap.Reconstruction(str(model_dir))
     else:
         logger.info("[map] %s mapping%s", mapper, " with GPS priors" if use_priors else "")
-        for key in ("mapper", "rescue", "mapping_focal", "camera_model", "dropped_far_from_gps"):
+        for key in ("rescue", "mapping_focal", "camera_model", "dropped_far_from_gps"):
             timer.data.pop(key, None)
 
         auto = camera_model == camera_models.AUTO
@@ -165,8 +165,8 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     with timer.timed("report"):
         report.write_ply(rec, output_dir)
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
-    for key in ("mapper", "mapping_focal", "camera_model", "focal_vs_prior", "warnings",
-                "rescue", "dropped_far_from_gps"):
+    for key in ("mapping_focal", "camera_model", "focal_vs_prior", "warnings", "rescue",
+                "dropped_far_from_gps"):
         if key in timer.data:
             rep[key] = timer.data[key]
     report.write_json(output_dir / "report.json", rep)
