@@ -70,7 +70,8 @@ def main() -> None:
     rec = pycolmap.Reconstruction(args.model)
     print(f"{args.model}: {rec.num_reg_images()} images, {rec.num_points3D()} points, "
           f"{rec.compute_mean_reprojection_error():.4f} px as mapped\n")
-    extra = " position median / max (m) | rotation median / max (deg) | ground (m) |" if args.truth else ""
+    extra = (" position median / max (m) | rotation median / max (deg) | ground (m) |"
+             if args.truth else "")
     print(f"| variant | wall s | reproj. error (px) | fx | fy | k1 | lens check |{extra}\n"
           f"|---|---:|---:|---:|---:|---:|---|{'---|---|---:|' if args.truth else ''}", flush=True)
     for name in ["as mapped"] * bool(args.truth) + args.variants:
