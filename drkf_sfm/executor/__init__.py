@@ -9,9 +9,11 @@ worker is recomputed by the engine (Dask reschedules the tasks of a dead worker,
 them). A remote cluster must see the image folder and
 features.h5 under the same paths (a shared file system).
 
-Dask is the engine we recommend and test (``[distributed]`` extra): on this 2-core machine a
-2-worker ``LocalCluster`` started in 71 s wall / 3.5 s CPU under load, while Ray's head node
-(GCS + raylet) timed out starting at all; see ``pipelines/bench_scale.py`` for the overhead.
+Both engines are in the ``[distributed]`` extra and tested. Of the two, Ray is the one we
+recommend: on the 2,000-photo simulated survey with two local workers it extracted in 110-135 s
+and matched in 42-44 s, Dask in 147-155 s and 51-54 s, with about 15 % less CPU than Dask
+(in-process on the same two cores: 120-158 s and 52-54 s; docs/results.md, "Executor"). Dask
+starts faster (0.6 s against 2.3 s) and is the smaller install.
 """
 
 from __future__ import annotations
@@ -165,7 +167,7 @@ class RayExecutor(Executor):
         try:
             import ray
         except ImportError:
-            raise UserError(f"--executor ray needs Ray: {INSTALL_HINT} ray") from None
+            raise UserError(f"--executor ray needs Ray: {INSTALL_HINT}") from None
         self.ray, self.owned = ray, not ray.is_initialized()
         if self.owned:
             ray.init(address=address, num_cpus=None if address else workers,
