@@ -5,8 +5,9 @@ flat ground bundle adjustment trades its terms against each other and the mapper
 fewer photos (fx/fy running to 2-5x the prior). So ``reconstruct --camera-model auto`` maps with
 ``SIMPLE_RADIAL`` (one focal from the EXIF prior, one radial term) and then bundle-adjusts the
 finished model once more under ``OPENCV`` (``convert``: focal, principal point and k1 carried
-over), keeping it only when the model is well constrained and the result is physically sane and
-no worse; otherwise the SIMPLE_RADIAL model stays. Either way as many photos register as with
+over; the lens fitted before the focal is freed), keeping it only when the model is well
+constrained, the result is physically sane and it lowers the error by ``MIN_LENS_GAIN``;
+otherwise the SIMPLE_RADIAL model stays. Either way as many photos register as with
 SIMPLE_RADIAL, and ``report.json`` says which model was kept and why. Where the mapper held the
 focal at its EXIF prior (``mapping.FIXED_FOCAL``) this refinement is the first to free it.
 """
