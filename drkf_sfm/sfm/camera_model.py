@@ -149,8 +149,8 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
     adjust_lens(trial)
     after = trial.compute_mean_reprojection_error()
     gain = 1 - after / before
-    decision["as_mapped_px"] = round(as_mapped, 4)
-    decision.update(reprojection_error_px={mapped: round(before, 4), model: round(after, 4)})
+    decision.update(as_mapped_px=round(as_mapped, 4),
+                    reprojection_error_px={mapped: round(before, 4), model: round(after, 4)})
     limit = MAX_HELD_FOCAL_CHANGE if focal_held else MAX_FOCAL_CHANGE
     for cid, cam in trial.cameras.items():
         why = insane(old[cid], cam, limit)
@@ -168,11 +168,8 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
                     f"({change:+.0%}). The EXIF focal may be wrong (or the ground too flat to "
                     f"tell): map again with --mapper-option ba_refine_focal_length=true")
             return rec, decision
-    if not after <= before or trial.num_reg_images() < n_img:
-        decision["reason"] = f"{model} did not lower the reprojection error ({before:.3f} -> {after:.3f} px)"
-        return rec, decision
-    if gain < MIN_LENS_GAIN:
-        decision["reason"] = (f"{model} lowered the reprojection error by {gain:.1%} only "
+    if gain < MIN_LENS_GAIN or trial.num_reg_images() < n_img:
+        decision["reason"] = (f"{model} lowered the reprojection error by {max(gain, 0):.1%} "
                               f"({before:.3f} -> {after:.3f} px; needs {MIN_LENS_GAIN:.0%}): "
                               "its extra lens terms would fit noise")
         return rec, decision

@@ -114,16 +114,14 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         logger.info("[map] %s mapping%s", mapper, " with GPS priors" if use_priors else "")
         for key in ("rescue", "mapping_focal", "camera_model", "dropped_far_from_gps"):
             timer.data.pop(key, None)
-
         auto = camera_model == camera_models.AUTO
 
         def map_once(options: Mapping[str, Any] | None) -> pycolmap.Reconstruction | None:
             with timer.timed("map"):
-                model = mapping.run_mapping(database_path, image_dir, model_dir,
-                                            use_priors=use_priors, verbose=verbose,
-                                            options=options, mapper=mapper, notes=timer.data,
-                                            hold_focal=auto)
-            return model
+                return mapping.run_mapping(database_path, image_dir, model_dir,
+                                           use_priors=use_priors, verbose=verbose,
+                                           options=options, mapper=mapper, notes=timer.data,
+                                           hold_focal=auto)
 
         rec = camera_models.map_and_refine(map_once, mapper_options, timer, refine_lens=auto)
         if rec is not None and auto:
