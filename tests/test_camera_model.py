@@ -203,3 +203,53 @@ def test_an_unneeded_lens_is_not_kept_and_the_focal_does_not_slide(flat_block):
     assert decision["kept"] == "PINHOLE", decision
     assert kept.cameras[1].mean_focal_length() == prior
     assert pose_errors(kept, truth)["position_rel_altitude"]["median"] < 0.002
+
+
+@pytest.fixture(scope="module")
+def distorted_block(tmp_path_factory):
+    """30 simulated photos through a barrel-distorting lens (the simulator's OPENCV camera),
+    a SIMPLE_RADIAL database, mapped with the focal and the radial term held."""
+    from drkf_sfm.sfm import mapping, reconstruct
+    from drkf_sfm.sim import SimConf, simulate
+
+    root = tmp_path_factory.mktemp("distorted")
+    truth = simulate(SimConf(photos=30, texture="procedural", seed=3, camera="opencv"),
+                     root / "survey", progress=False)
+    images = root / "survey" / "images"
+    reconstruct.run(images, root / "out", features="sift", max_keypoints=1024, resize_max=640,
+                    num_neighbors=8, camera_model="SIMPLE_RADIAL", device="cpu")
+    database = root / "out" / "database.db"
+    with pycolmap.Database.open(str(database)) as db:
+        prior = db.read_all_cameras()[0]
+    rec = mapping.run_mapping(database, images, root / "held" / "sparse" / "0", hold_focal=True)
+    return rec, prior, truth
+
+
+def test_the_lens_held_while_mapping_is_freed_by_the_refinement(distorted_block, monkeypatch):
+    """Mapping holds the focal and SIMPLE_RADIAL's k at the database's values (a free k with a
+    held focal domes a flat block); the refinement frees them: OPENCV when it is sane, else
+    SIMPLE_RADIAL's own focal and k."""
+    from drkf_sfm.sim import pose_errors
+
+    rec, prior, truth = distorted_block
+    assert rec.num_reg_images() == 30
+    cam = rec.cameras[prior.camera_id]
+    assert list(cam.params) == list(prior.params)  # f at the EXIF prior, k = 0
+
+    kept, decision = camera_model.refine(rec, focal_held=True)
+    assert decision["kept"] == "OPENCV", decision
+    assert kept.compute_mean_reprojection_error() < 0.9 * decision["reprojection_error_px"][
+        "SIMPLE_RADIAL"]
+    assert kept.cameras[prior.camera_id].params[4] < -0.02  # k1 of a barrel lens (truth -0.06)
+
+    monkeypatch.setattr(camera_model, "MAX_TANGENTIAL", 0.0)  # OPENCV refused as implausible
+    kept, decision = camera_model.refine(rec, focal_held=True)
+    assert decision["kept"] == "SIMPLE_RADIAL" and "SIMPLE_RADIAL freed" in decision["tried"]
+    assert "tangential" in decision["reason"], decision
+    errs = decision["reprojection_error_px"]
+    assert errs["SIMPLE_RADIAL freed"] < (1 - camera_model.MIN_LENS_GAIN) * errs["SIMPLE_RADIAL"]
+    f, _, _, k = kept.cameras[prior.camera_id].params
+    assert k < -0.02 and abs(f / prior.params[0] - 1) < camera_model.MAX_HELD_FOCAL_CHANGE
+    assert kept.compute_mean_reprojection_error() == pytest.approx(errs["SIMPLE_RADIAL freed"],
+                                                                   abs=1e-4)
+    assert pose_errors(kept, truth)["position_rel_altitude"]["median"] < 0.01

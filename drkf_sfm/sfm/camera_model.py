@@ -9,7 +9,9 @@ over; the lens fitted before the focal is freed), keeping it only when the model
 constrained, the result is physically sane and it lowers the error by ``MIN_LENS_GAIN``;
 otherwise the SIMPLE_RADIAL model stays. Either way as many photos register as with
 SIMPLE_RADIAL, and ``report.json`` says which model was kept and why. Where the mapper held the
-focal at its EXIF prior (``mapping.FIXED_FOCAL``) this refinement is the first to free it.
+focal at its EXIF prior and the radial term at 0 (``mapping.FIXED_FOCAL``) this refinement is
+the first to free them: when OPENCV is not kept, SIMPLE_RADIAL's own focal and k are freed and
+kept under the same rules.
 """
 
 from __future__ import annotations
@@ -77,16 +79,18 @@ def _params(cam: pycolmap.Camera) -> dict[str, float]:
 
 def insane(before: pycolmap.Camera, after: pycolmap.Camera,
            max_focal_change: float = MAX_FOCAL_CHANGE) -> str | None:
-    """Why a refined OPENCV camera is not physically plausible (None if it is)."""
+    """Why a refined camera (OPENCV, or any model with f first) is not physically plausible
+    (None if it is)."""
     p = _params(after)
     f0 = before.mean_focal_length()
-    if abs(p["fx"] / p["fy"] - 1) > MAX_ASPECT:
+    if "fx" in p and abs(p["fx"] / p["fy"] - 1) > MAX_ASPECT:
         return f"fx/fy = {p['fx'] / p['fy']:.3f}"
     if abs(after.mean_focal_length() / f0 - 1) > max_focal_change:
         return f"focal moved from {f0:.0f} to {after.mean_focal_length():.0f} px"
-    if max(abs(p["k1"]), abs(p["k2"])) > MAX_RADIAL:
-        return f"radial terms k1 {p['k1']:.3f}, k2 {p['k2']:.3f}"
-    if max(abs(p["p1"]), abs(p["p2"])) > MAX_TANGENTIAL:
+    radial = {k: p[k] for k in ("k", "k1", "k2") if k in p}
+    if radial and max(map(abs, radial.values())) > MAX_RADIAL:
+        return "radial terms " + ", ".join(f"{k} {v:.3f}" for k, v in radial.items())
+    if max(abs(p.get("p1", 0.0)), abs(p.get("p2", 0.0))) > MAX_TANGENTIAL:
         return f"tangential terms p1 {p['p1']:.4f}, p2 {p['p2']:.4f}"
     return None
 
@@ -122,13 +126,53 @@ def adjust_lens(trial: pycolmap.Reconstruction,
     pycolmap.bundle_adjustment(trial, opts)
 
 
+def _lens_trial(rec: pycolmap.Reconstruction, model: str | None, before: float, name: str,
+                focal_held: bool, decision: dict[str, Any]
+                ) -> tuple[pycolmap.Reconstruction, str | None]:
+    """``rec`` with its lens freed under ``model`` (None: each camera's own model) and
+    adjusted (``adjust_lens``), and why it is not to be kept (None: keep it). Its error goes to
+    ``decision["reprojection_error_px"][name]``; a plausible lens that pays for itself but
+    moves a held focal beyond ``MAX_HELD_FOCAL_CHANGE`` sets ``decision["warning"]``."""
+    trial = pycolmap.Reconstruction(rec)
+    old = {cid: cam for cid, cam in rec.cameras.items()}
+    for cid, cam in old.items():
+        trial.cameras[cid] = convert(cam, model or cam.model.name)
+    adjust_lens(trial)
+    after = trial.compute_mean_reprojection_error()
+    gain = 1 - after / before
+    decision["reprojection_error_px"][name] = round(after, 4)
+    limit = MAX_HELD_FOCAL_CHANGE if focal_held else MAX_FOCAL_CHANGE
+    for cid, cam in trial.cameras.items():
+        why = insane(old[cid], cam, limit)
+        if why:
+            change = cam.mean_focal_length() / old[cid].mean_focal_length() - 1
+            # evidence against the EXIF focal only from an otherwise plausible lens: a
+            # degenerate trial (fx/fy or distortion off, as on a small flat block) says nothing
+            if (focal_held and gain >= MIN_LENS_GAIN
+                    and insane(old[cid], cam, float("inf")) is None):
+                decision["focal_change"] = round(change, 4)
+                decision["warning"] = (
+                    f"camera {cid}: mapped at its EXIF focal of {old[cid].mean_focal_length():.0f}"
+                    f" px, the lens refinement moved it to {cam.mean_focal_length():.0f} px "
+                    f"({change:+.0%}). The EXIF focal may be wrong (or the ground too flat to "
+                    f"tell): map again with --mapper-option ba_refine_focal_length=true")
+            return trial, f"camera {cid}: {why}, not a plausible lens"
+    if gain < MIN_LENS_GAIN or trial.num_reg_images() < rec.num_reg_images():
+        return trial, (f"{name} lowered the reprojection error by {max(gain, 0):.1%} "
+                       f"({before:.3f} -> {after:.3f} px; needs {MIN_LENS_GAIN:.0%}): "
+                       "its extra lens terms would fit noise")
+    return trial, None
+
+
 def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held: bool = False
            ) -> tuple[pycolmap.Reconstruction, dict[str, Any]]:
     """``rec`` bundle-adjusted under ``model`` if that is well constrained, sane and lowers
     the error by ``MIN_LENS_GAIN``; else ``rec`` adjusted as mapped (``adjust_poses``), or
     ``rec`` itself when too small to refine. Returns (model to keep, decision for
-    report.json). ``focal_held``: the mapper kept the focal at its EXIF prior (the focal may
-    move ``MAX_HELD_FOCAL_CHANGE``); when a lens that pays for itself wants more, the decision
+    report.json). ``focal_held``: the mapper kept the focal at its EXIF prior and the lens's
+    terms as they were (``mapping.FIXED_FOCAL``), so where ``model`` is not kept the mapped
+    model's own focal and terms are freed and kept under the same rules (the focal may move
+    ``MAX_HELD_FOCAL_CHANGE``); when a lens that pays for itself wants more, the decision
     carries a ``warning``."""
     # the database's model (SIMPLE_RADIAL under --camera-model auto; `map` takes any)
     mapped = "/".join(sorted({cam.model.name for cam in rec.cameras.values()})) or MAPPING_MODEL
@@ -142,40 +186,26 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
     rec = pycolmap.Reconstruction(rec)
     adjust_poses(rec)
     before = rec.compute_mean_reprojection_error()
-    trial = pycolmap.Reconstruction(rec)
-    old = {cid: cam for cid, cam in rec.cameras.items()}
-    for cid, cam in old.items():
-        trial.cameras[cid] = convert(cam, model)
-    adjust_lens(trial)
-    after = trial.compute_mean_reprojection_error()
-    gain = 1 - after / before
     decision.update(as_mapped_px=round(as_mapped, 4),
-                    reprojection_error_px={mapped: round(before, 4), model: round(after, 4)})
-    limit = MAX_HELD_FOCAL_CHANGE if focal_held else MAX_FOCAL_CHANGE
-    for cid, cam in trial.cameras.items():
-        why = insane(old[cid], cam, limit)
-        if why:
-            decision["reason"] = f"camera {cid}: {why}, not a plausible lens"
-            change = cam.mean_focal_length() / old[cid].mean_focal_length() - 1
-            # evidence against the EXIF focal only from an otherwise plausible lens: a
-            # degenerate trial (fx/fy or distortion off, as on a small flat block) says nothing
-            if (focal_held and gain >= MIN_LENS_GAIN
-                    and insane(old[cid], cam, float("inf")) is None):
-                decision["focal_change"] = round(change, 4)
-                decision["warning"] = (
-                    f"camera {cid}: mapped at its EXIF focal of {old[cid].mean_focal_length():.0f}"
-                    f" px, the lens refinement moved it to {cam.mean_focal_length():.0f} px "
-                    f"({change:+.0%}). The EXIF focal may be wrong (or the ground too flat to "
-                    f"tell): map again with --mapper-option ba_refine_focal_length=true")
-            return rec, decision
-    if gain < MIN_LENS_GAIN or trial.num_reg_images() < n_img:
-        decision["reason"] = (f"{model} lowered the reprojection error by {max(gain, 0):.1%} "
-                              f"({before:.3f} -> {after:.3f} px; needs {MIN_LENS_GAIN:.0%}): "
-                              "its extra lens terms would fit noise")
+                    reprojection_error_px={mapped: round(before, 4)})
+    trial, why = _lens_trial(rec, model, before, model, focal_held, decision)
+    if why is None:
+        decision.update(kept=model, reason=f"well constrained and sane; reprojection error "
+                                           f"{before:.3f} -> {trial.compute_mean_reprojection_error():.3f} px")
+        return trial, decision
+    decision["reason"] = why
+    if "warning" in decision or not focal_held or mapped == model:
         return rec, decision
-    decision.update(kept=model, reason=f"well constrained and sane; reprojection error "
-                                       f"{before:.3f} -> {after:.3f} px")
-    return trial, decision
+    # the mapper held this lens: its own terms (SIMPLE_RADIAL's focal and k) are still unfitted
+    freed = f"{mapped} freed"
+    decision["tried"] = f"{model}, then {freed}"
+    own, why_own = _lens_trial(rec, None, before, freed, focal_held, decision)
+    if why_own is None:
+        decision.update(kept=mapped, reason=f"{why}; {freed}: well constrained and sane, "
+                        f"reprojection error {before:.3f} -> {own.compute_mean_reprojection_error():.3f} px")
+        return own, decision
+    decision["reason"] = f"{why}; {why_own}"
+    return rec, decision
 
 
 def map_and_refine(map_once: Callable[[Mapping[str, Any] | None], pycolmap.Reconstruction | None],
