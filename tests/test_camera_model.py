@@ -208,7 +208,8 @@ def test_an_unneeded_lens_is_not_kept_and_the_focal_does_not_slide(flat_block):
 @pytest.fixture(scope="module")
 def distorted_block(tmp_path_factory):
     """30 simulated photos through a barrel-distorting lens (the simulator's OPENCV camera),
-    a SIMPLE_RADIAL database, mapped with the focal and the radial term held."""
+    a SIMPLE_RADIAL database, mapped with the focal held and (a user's option) the radial term
+    too, so that the whole lens is left to the refinement."""
     from drkf_sfm.sfm import mapping, reconstruct
     from drkf_sfm.sim import SimConf, simulate
 
@@ -221,17 +222,17 @@ def distorted_block(tmp_path_factory):
     database = root / "out" / "database.db"
     with pycolmap.Database.open(str(database)) as db:
         prior = db.read_all_cameras()[0]
-    rec = mapping.run_mapping(database, images, root / "held" / "sparse" / "0", hold_focal=True)
-    return rec, prior, truth
+    rec = mapping.run_mapping(database, images, root / "held" / "sparse" / "0", hold_focal=True,
+                              options={"ba_refine_extra_params": False})
+    return rec, prior, truth, database, images
 
 
 def test_the_lens_held_while_mapping_is_freed_by_the_refinement(distorted_block, monkeypatch):
-    """Mapping holds the focal and SIMPLE_RADIAL's k at the database's values (a free k with a
-    held focal domes a flat block); the refinement frees them: OPENCV when it is sane, else
-    SIMPLE_RADIAL's own focal and k."""
+    """A lens held while mapping (the focal at its EXIF prior, k at 0) is freed by the
+    refinement: OPENCV when it is sane, else SIMPLE_RADIAL's own focal and k."""
     from drkf_sfm.sim import pose_errors
 
-    rec, prior, truth = distorted_block
+    rec, prior, truth, _, _ = distorted_block
     assert rec.num_reg_images() == 30
     cam = rec.cameras[prior.camera_id]
     assert list(cam.params) == list(prior.params)  # f at the EXIF prior, k = 0
@@ -253,3 +254,14 @@ def test_the_lens_held_while_mapping_is_freed_by_the_refinement(distorted_block,
     assert kept.compute_mean_reprojection_error() == pytest.approx(errs["SIMPLE_RADIAL freed"],
                                                                    abs=1e-4)
     assert pose_errors(kept, truth)["position_rel_altitude"]["median"] < 0.01
+
+
+def test_the_radial_term_stays_free_while_the_focal_is_held(distorted_block, tmp_path):
+    """By default mapping holds the focal only: held at 0 too, a real lens's distortion
+    misplaced oblique photos by 18 m (lewis; docs/results.md)."""
+    from drkf_sfm.sfm import mapping
+
+    _, prior, _, database, images = distorted_block
+    rec = mapping.run_mapping(database, images, tmp_path / "sparse" / "0", hold_focal=True)
+    f, _, _, k = rec.cameras[prior.camera_id].params
+    assert f == prior.params[0] and k < -0.01  # a barrel lens (truth k1 -0.06)

@@ -9,9 +9,9 @@ over; the lens fitted before the focal is freed), keeping it only when the model
 constrained, the result is physically sane and it lowers the error by ``MIN_LENS_GAIN``;
 otherwise the SIMPLE_RADIAL model stays. Either way as many photos register as with
 SIMPLE_RADIAL, and ``report.json`` says which model was kept and why. Where the mapper held the
-focal at its EXIF prior and the radial term at 0 (``mapping.FIXED_FOCAL``) this refinement is
-the first to free them: when OPENCV is not kept, SIMPLE_RADIAL's own focal and k are freed and
-kept under the same rules.
+focal at its EXIF prior (``mapping.FIXED_FOCAL``, or a user's mapper options held the lens) this
+refinement is the first to free it: when OPENCV is not kept, SIMPLE_RADIAL's own focal and k
+are freed and kept under the same rules.
 """
 
 from __future__ import annotations
@@ -169,9 +169,9 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
     """``rec`` bundle-adjusted under ``model`` if that is well constrained, sane and lowers
     the error by ``MIN_LENS_GAIN``; else ``rec`` adjusted as mapped (``adjust_poses``), or
     ``rec`` itself when too small to refine. Returns (model to keep, decision for
-    report.json). ``focal_held``: the mapper kept the focal at its EXIF prior and the lens's
-    terms as they were (``mapping.FIXED_FOCAL``), so where ``model`` is not kept the mapped
-    model's own focal and terms are freed and kept under the same rules (the focal may move
+    report.json). ``focal_held``: the mapper kept the focal at its EXIF prior
+    (``mapping.FIXED_FOCAL``), so where ``model`` is not kept the mapped model's own focal and
+    terms are freed and kept under the same rules (the focal may move
     ``MAX_HELD_FOCAL_CHANGE``); when a lens that pays for itself wants more, the decision
     carries a ``warning``."""
     # the database's model (SIMPLE_RADIAL under --camera-model auto; `map` takes any)
@@ -196,7 +196,7 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
     decision["reason"] = why
     if "warning" in decision or not focal_held or mapped == model:
         return rec, decision
-    # the mapper held this lens: its own terms (SIMPLE_RADIAL's focal and k) are still unfitted
+    # the mapper held this focal: no adjustment has freed it yet
     freed = f"{mapped} freed"
     decision["tried"] = f"{model}, then {freed}"
     own, why_own = _lens_trial(rec, None, before, freed, focal_held, decision)

@@ -42,14 +42,11 @@ DEFAULT_INCREMENTAL = {"mapper.ba_global_ignore_redundant_points3D": True,
 # most of their time creeping along that direction, and stopping them earlier (1e-5) let a
 # 2,000-photo simulated block slide to 0.26x its focal. With the focal held, 1e-5 is safe: that
 # block maps in 490 s instead of 628 with smaller pose errors against the truth, also from a
-# prior 4 % off, and caliterra in half the time (docs/results.md, "Speed"). The lens's extra
-# terms (SIMPLE_RADIAL's k) are held with it, at the database's values (0), for the same reason:
-# with the focal fixed, a free radial term takes up the curvature of a flat block instead (the
-# 2,000-photo block came out domed, 2.5 m median from the truth with k = -0.0018; 0.43 m with k
-# held). The lens refinement frees both (docs/results.md, "Scale").
+# prior 4 % off, and caliterra in half the time (docs/results.md, "Speed"). The radial term
+# stays free: held at 0 with the focal, a real lens's distortion (lewis: k1 -0.05, oblique
+# photos) misplaced photos by 18 m (docs/results.md, "The radial term held while mapping").
 FOCAL_OPTION = "ba_refine_focal_length"
-FIXED_FOCAL = {FOCAL_OPTION: False, "ba_refine_extra_params": False,
-               "ba_global_function_tolerance": 1e-5}
+FIXED_FOCAL = {FOCAL_OPTION: False, "ba_global_function_tolerance": 1e-5}
 
 
 def user_focal_choice(options: Mapping[str, Any] | None) -> tuple[str, Any] | None:
@@ -60,9 +57,8 @@ def user_focal_choice(options: Mapping[str, Any] | None) -> tuple[str, Any] | No
 
 
 def holds_focal(database_path: str | Path, use_priors: bool) -> bool:
-    """Whether mapping keeps the focal at its EXIF prior, and the lens's extra terms as they
-    are (``FIXED_FOCAL``): with priors and an EXIF focal on every camera (else COLMAP's guess,
-    1.2x the long side, must be refined)."""
+    """Whether mapping keeps the focal at its EXIF prior (``FIXED_FOCAL``): with priors and an
+    EXIF focal on every camera (else COLMAP's guess, 1.2x the long side, must be refined)."""
     if not use_priors:
         return False
     with pycolmap.Database.open(str(database_path)) as db:
@@ -259,9 +255,8 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     ``model_dir/../models``. With ``rescue`` (incremental and hierarchical mappers), photos
     left out get a second, incremental pass from the model with relaxed thresholds
     (``sfm.rescue``); its decision goes to ``notes["rescue"]``. ``hold_focal``: the caller
-    refines the lens afterwards, so the focal may stay at its EXIF prior, and the radial term
-    as it is, while mapping (``FIXED_FOCAL``, ``holds_focal``); what was done goes to
-    ``notes["mapping_focal"]``.
+    refines the lens afterwards, so the focal may stay at its EXIF prior while mapping
+    (``FIXED_FOCAL``, ``holds_focal``); what was done goes to ``notes["mapping_focal"]``.
     """
     check_mapper(mapper)
     set_colmap_verbosity(verbose)
@@ -343,8 +338,7 @@ def _focal_note(fixed: bool, use_priors: bool, mapper: str, options: Mapping[str
         key, value = choice
         return {"held": not value, "reason": f"mapper option {key}={value}"}
     if fixed:
-        why = ("GPS priors and an EXIF focal on every camera; the radial term is held with it "
-               "and the lens refinement frees both")
+        why = "GPS priors and an EXIF focal on every camera; the lens refinement frees it"
     elif mapper == "global":
         why = "the global mapper takes no GPS priors"
     elif not hold:
