@@ -106,14 +106,15 @@ def test_focal_against_the_exif_prior(caliterra_recon, tmp_path):
 
 
 def test_a_wrong_exif_focal_is_mapped_again_with_the_focal_refined(caliterra_recon, tmp_path):
-    """Held at a prior 20 % too short, the lens refinement wants far more than an EXIF focal
-    can be off: the photos are mapped again with the focal refined, as COLMAP does, and
-    report.json says so. The real prior is held and refined without a second try."""
+    """With --hold-focal and a prior 20 % too short, the lens refinement wants far more than
+    an EXIF focal can be off: the photos are mapped again with the focal refined, as COLMAP
+    does, and report.json says so. By default the focal is refined while mapping."""
     from drkf_sfm.sfm import exif, reconstruct
 
     out, images = caliterra_recon["out"], caliterra_recon["images"]
     report = json.loads((out / "report.json").read_text())
-    assert report["mapping_focal"]["held"] is True and "first_try" not in report["mapping_focal"]
+    assert report["mapping_focal"]["held"] is False and "--hold-focal" in report["mapping_focal"][
+        "reason"]
 
     database = tmp_path / "database.db"
     shutil.copy(out / "database.db", database)
@@ -124,7 +125,8 @@ def test_a_wrong_exif_focal_is_mapped_again_with_the_focal_refined(caliterra_rec
                       for name, p in zip(cam.params_info.split(", "), cam.params)]
         db.update_camera(cam)
     gps = {n: exif.read_gps(images / n) for n in sorted(p.name for p in images.iterdir())}
-    rec = reconstruct.map_and_register(database, images, tmp_path / "out", gps, camera_model="auto")
+    rec = reconstruct.map_and_register(database, images, tmp_path / "out", gps, camera_model="auto",
+                                       hold_focal=True)
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     note = report["mapping_focal"]
     assert note["held"] is False and "mapped again" in note["reason"], note

@@ -150,7 +150,7 @@ def test_a_degenerate_lens_trial_is_no_evidence_against_the_exif_focal(survey, t
     names = sorted(p.name for p in survey["images"].iterdir())
     gps = {n: exif.read_gps(survey["images"] / n) for n in names}
     rec = reconstruct.map_and_register(database, survey["images"], tmp_path / "out", gps,
-                                       camera_model="auto")
+                                       camera_model="auto", hold_focal=True)
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["mapping_focal"]["held"] is True and "first_try" not in report["mapping_focal"]
     assert "warning" not in report["camera_model"]

@@ -27,6 +27,13 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
 
 
+def _add_hold_focal(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--hold-focal", action="store_true",
+                   help="with --camera-model auto: keep the focal at its EXIF prior while "
+                        "mapping and free it in the lens refinement (maps small surveys up to "
+                        "2x faster; large flat blocks can come out domed: docs/pipeline.md)")
+
+
 def _add_vertical(p: argparse.ArgumentParser) -> None:
     p.add_argument("--georef-vertical", choices=("auto", "level", "gps"), default="auto",
                    help="geo-registration: 'level' takes the cameras' mean viewing direction "
@@ -67,6 +74,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_arguments(p, workers=False)
     _add_common(p)
     _add_vertical(p)
+    _add_hold_focal(p)
     p.set_defaults(func=_reconstruct)
 
     p = subparsers.add_parser(
@@ -100,6 +108,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "safe, as reconstruct does; keep: the database's cameras as they are")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
     _add_vertical(p)
+    _add_hold_focal(p)
     p.set_defaults(func=_map)
 
 
@@ -114,7 +123,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
         camera_mode=args.camera_mode, camera_model=args.camera_model,
         gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical,
         mapper=args.mapper, mapper_options=_parse_options(args.mapper_option),
-        executor=args.executor, cluster=args.cluster)
+        hold_focal=args.hold_focal, executor=args.executor, cluster=args.cluster)
     rec = reconstruct.main(conf, args.images, args.output)
     line = _diagnosis(args.output)
     if rec is None:
@@ -184,7 +193,8 @@ def _map(args: argparse.Namespace) -> int:
                                            mapper=args.mapper,
                                            mapper_options=_parse_options(args.mapper_option),
                                            camera_model=None if args.camera_model == "keep"
-                                           else args.camera_model)
+                                           else args.camera_model,
+                                           hold_focal=args.hold_focal)
     if rec is None:
         print("drkf-sfm map: no model could be built")
         return 1

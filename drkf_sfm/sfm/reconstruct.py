@@ -64,6 +64,10 @@ class ReconstructConf:
     mapper: str = "incremental"  # incremental | global | hierarchical (mapping.MAPPERS)
     # passed on to the mapper's pycolmap options (e.g. {"min_num_matches": 10})
     mapper_options: dict = field(default_factory=dict)
+    # with camera_model "auto": the focal stays at its EXIF prior while mapping and the lens
+    # refinement frees it (mapping.FIXED_FOCAL). Off by default: faster on small surveys, but a
+    # 2,000-photo flat block came out domed (docs/results.md, "The focal and the dome").
+    hold_focal: bool = False
     executor: str = "local"  # local | dask | ray: where extraction and matching compute
     cluster: str | None = None  # the Dask scheduler / Ray head; None: a local cluster
     device: str = "auto"
@@ -98,8 +102,8 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                      stages: Stages | None = None,
                      settings: Mapping[str, Any] | None = None,
                      mapper_options: Mapping[str, Any] | None = None,
-                     mapper: str = "incremental", camera_model: str | None = None
-                     ) -> pycolmap.Reconstruction | None:
+                     mapper: str = "incremental", camera_model: str | None = None,
+                     hold_focal: bool = False) -> pycolmap.Reconstruction | None:
     """Map (unless ``skip_mapping`` and a model exists), geo-register, write the report.
 
     ``camera_model="auto"``: the database holds SIMPLE_RADIAL cameras; after mapping the model
@@ -121,7 +125,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                 return mapping.run_mapping(database_path, image_dir, model_dir,
                                            use_priors=use_priors, verbose=verbose,
                                            options=options, mapper=mapper, notes=timer.data,
-                                           hold_focal=auto)
+                                           hold_focal=auto and hold_focal)
 
         rec = camera_models.map_and_refine(map_once, mapper_options, timer, refine_lens=auto)
         if rec is not None and auto:
@@ -220,7 +224,8 @@ class _Run:
                          "camera_model": conf.camera_model, "gps_std_m": list(conf.gps_std),
                          "georef_vertical": conf.georef_vertical,
                          "mapper": conf.mapper,
-                         "mapper_options": dict(conf.mapper_options)}
+                         "mapper_options": dict(conf.mapper_options),
+                         "hold_focal": conf.hold_focal}
         if conf.overwrite:
             for p in (self.paths["pairs"], self.paths["database"]):
                 p.unlink(missing_ok=True)
@@ -262,7 +267,8 @@ class _Run:
         self.match()
         self.import_(survey, priors)
         key = digest(self.stages.key("import"), priors, self.conf.mapper_options,
-                     *([self.conf.mapper] if self.conf.mapper != "incremental" else []))
+                     *([self.conf.mapper] if self.conf.mapper != "incremental" else []),
+                     *(["hold_focal"] if self.conf.hold_focal else []))
         skip = self.stages.done("map", key)
         if not skip:
             self.stages.forget("map")
@@ -272,7 +278,8 @@ class _Run:
                                skip_mapping=skip, vertical=self.conf.georef_vertical,
                                stages=self.stages, settings=self.settings,
                                mapper_options=self.conf.mapper_options,
-                               mapper=self.conf.mapper, camera_model=self.conf.camera_model)
+                               mapper=self.conf.mapper, camera_model=self.conf.camera_model,
+                               hold_focal=self.conf.hold_focal)
         if rec is not None:
             self.stages.mark("map", key)
         return rec
