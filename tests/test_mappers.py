@@ -43,9 +43,17 @@ def test_mapper_recovers_true_poses(survey, mapper):
     assert report["georegistration"]["registered"], report["georegistration"]
 
 
-def test_unknown_mapper_is_a_user_error(tmp_path):
+def test_unknown_mapper_is_a_user_error(tmp_path, capsys):
     with pytest.raises(UserError, match="mapper must be one of"):
         reconstruct.ReconstructConf(mapper="magic").check()
+    with pytest.raises(UserError, match="--hold-focal needs --camera-model auto"):
+        reconstruct.ReconstructConf(hold_focal=True, camera_model="PINHOLE").check()
+    from drkf_sfm import cli
+
+    (tmp_path / "database.db").touch()
+    assert cli.main(["map", str(tmp_path), "--database", str(tmp_path / "database.db"), "-o",
+                     str(tmp_path / "out"), "--hold-focal", "--camera-model", "keep"]) == 2
+    assert "--hold-focal needs --camera-model auto" in capsys.readouterr().err
     from drkf_sfm.sfm.mapping import set_options
     import pycolmap
 

@@ -182,6 +182,9 @@ def _map(args: argparse.Namespace) -> int:
 
     if not args.database.is_file():
         raise UserError(f"the database {args.database} does not exist")
+    if args.hold_focal and args.camera_model != "auto":
+        raise UserError("--hold-focal needs --camera-model auto (the lens refinement frees the "
+                        "focal it held)")
     names = image_names(args.images)
     out = prepare_output(args.output)
     gps = {n: exif.read_gps(args.images / n) for n in names}

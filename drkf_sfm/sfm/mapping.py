@@ -36,15 +36,16 @@ MAPPERS = ("incremental", "global", "hierarchical")
 # one without (docs/results.md, "Speed"). Mapper options given by the user override these.
 DEFAULT_INCREMENTAL = {"mapper.ba_global_ignore_redundant_points3D": True,
                        "ba_global_function_tolerance": 1e-6}
-# With GPS priors and an EXIF focal on every camera, the focal length stays at its prior while
-# mapping, and is freed only by the final lens refinement (``camera_model.refine``). Over flat
-# ground focal length and depth trade against each other: the adjustments with priors spent
-# most of their time creeping along that direction, and stopping them earlier (1e-5) let a
-# 2,000-photo simulated block slide to 0.26x its focal. With the focal held, 1e-5 is safe: that
-# block maps in 490 s instead of 628 with smaller pose errors against the truth, also from a
-# prior 4 % off, and caliterra in half the time (docs/results.md, "Speed"). The radial term
-# stays free: held at 0 with the focal, a real lens's distortion (lewis: k1 -0.05, oblique
-# photos) misplaced photos by 18 m (docs/results.md, "The radial term held while mapping").
+# With --hold-focal (GPS priors and an EXIF focal on every camera), the focal length stays at its
+# prior while mapping, and is freed only by the final lens refinement (``camera_model.refine``).
+# Over flat ground focal length and depth trade against each other: the adjustments with priors
+# spent most of their time creeping along that direction, and stopping them earlier (1e-5) let
+# a 2,000-photo simulated block slide to 0.26x its focal; with the focal held, 1e-5 is safe and
+# caliterra maps in half the time (docs/results.md, "Speed"). Not the default: with the focal
+# held, the radial term and the curvature of a flat block trade instead (that block came out
+# domed, 2.5 m median from the truth; 0.27 m with the focal refined), and holding the radial
+# term too misplaced photos of a real, distorting lens by 18 m (lewis; docs/results.md, "The
+# focal and the dome").
 FOCAL_OPTION = "ba_refine_focal_length"
 FIXED_FOCAL = {FOCAL_OPTION: False, "ba_global_function_tolerance": 1e-5}
 
