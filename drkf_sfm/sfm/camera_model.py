@@ -22,6 +22,7 @@ from typing import Any, Callable, Mapping
 
 import pycolmap
 
+from ..errors import UserError
 from .mapping import FOCAL_OPTION, user_focal_choice
 
 logger = logging.getLogger(__name__)
@@ -190,8 +191,9 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
                     reprojection_error_px={mapped: round(before, 4)})
     trial, why = _lens_trial(rec, model, before, model, focal_held, decision)
     if why is None:
+        after = trial.compute_mean_reprojection_error()
         decision.update(kept=model, reason=f"well constrained and sane; reprojection error "
-                                           f"{before:.3f} -> {trial.compute_mean_reprojection_error():.3f} px")
+                                           f"{before:.3f} -> {after:.3f} px")
         return trial, decision
     decision["reason"] = why
     if "warning" in decision or not focal_held or mapped == model:
@@ -201,11 +203,20 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
     decision["tried"] = f"{model}, then {freed}"
     own, why_own = _lens_trial(rec, None, before, freed, focal_held, decision)
     if why_own is None:
+        after = own.compute_mean_reprojection_error()
         decision.update(kept=mapped, reason=f"{why}; {freed}: well constrained and sane, "
-                        f"reprojection error {before:.3f} -> {own.compute_mean_reprojection_error():.3f} px")
+                                            f"reprojection error {before:.3f} -> {after:.3f} px")
         return own, decision
     decision["reason"] = f"{why}; {why_own}"
     return rec, decision
+
+
+def check_hold_focal(hold_focal: bool, camera_model: str | None) -> None:
+    """A ``UserError`` for ``--hold-focal`` without ``--camera-model auto``: only the lens
+    refinement of ``auto`` frees the focal it held."""
+    if hold_focal and camera_model != AUTO:
+        raise UserError("--hold-focal needs --camera-model auto (the lens refinement frees the "
+                        "focal it held)")
 
 
 def map_and_refine(map_once: Callable[[Mapping[str, Any] | None], pycolmap.Reconstruction | None],

@@ -178,13 +178,12 @@ def _import(args: argparse.Namespace) -> int:
 def _map(args: argparse.Namespace) -> int:
     from ..features.images import image_names
     from . import exif, reconstruct
+    from .camera_model import check_hold_focal
     from .output_folder import output_lock, prepare_output
 
     if not args.database.is_file():
         raise UserError(f"the database {args.database} does not exist")
-    if args.hold_focal and args.camera_model != "auto":
-        raise UserError("--hold-focal needs --camera-model auto (the lens refinement frees the "
-                        "focal it held)")
+    check_hold_focal(args.hold_focal, args.camera_model)
     names = image_names(args.images)
     out = prepare_output(args.output)
     gps = {n: exif.read_gps(args.images / n) for n in names}

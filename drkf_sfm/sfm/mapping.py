@@ -343,7 +343,8 @@ def _focal_note(fixed: bool, use_priors: bool, mapper: str, options: Mapping[str
     elif mapper == "global":
         why = "the global mapper takes no GPS priors"
     elif not hold:
-        why = "refined while mapping (COLMAP's default; --hold-focal holds it)"
+        why = ("refined while mapping (COLMAP's default; --hold-focal with --camera-model auto "
+               "holds it)")
     else:
         why = "no GPS priors" if not use_priors else "a camera has no EXIF focal"
     return {"held": fixed, "reason": why}

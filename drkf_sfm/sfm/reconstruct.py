@@ -85,9 +85,7 @@ class ReconstructConf:
             raise UserError(f"camera mode must be one of {', '.join(database.CAMERA_MODES)}")
         if self.camera_model not in (camera_models.AUTO, *database.CAMERA_MODELS):
             raise UserError(f"camera model must be auto or one of {', '.join(database.CAMERA_MODELS)}")
-        if self.hold_focal and self.camera_model != camera_models.AUTO:
-            raise UserError("--hold-focal needs --camera-model auto (the lens refinement frees "
-                            "the focal it held)")
+        camera_models.check_hold_focal(self.hold_focal, self.camera_model)
         mapping.check_mapper(self.mapper)
         from ..executor import ENGINES
 
