@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "drkf_sfm.bench.bev_cli",
     "drkf_sfm.train.cli",
     "drkf_sfm.sim.cli",
+    "drkf_sfm.steerers.cli",
 )
 
 

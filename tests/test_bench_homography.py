@@ -72,7 +72,7 @@ def test_identical_features_identity_h_give_mma_one():
     desc = rng.normal(size=(300, 64)).astype(np.float32)
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
     f = {"keypoints": kp, "descriptors": desc}
-    m0 = match_pair(f, f, _matcher())
+    m0, _ = match_pair(f, f, _matcher())
     assert (m0 == np.arange(300)).all()
     acc = pair_accuracy(match_errors(kp, kp, m0, np.eye(3)))
     assert acc[0] == pytest.approx(1.0)
@@ -84,7 +84,7 @@ def test_shuffled_descriptors_give_near_zero():
     desc = rng.normal(size=(500, 128)).astype(np.float32)
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
     perm = rng.permutation(500)
-    m0 = match_pair({"keypoints": kp, "descriptors": desc},
+    m0, _ = match_pair({"keypoints": kp, "descriptors": desc},
                     {"keypoints": kp, "descriptors": desc[perm]}, _matcher())
     assert (m0 >= 0).sum() > 450  # the descriptors still match, to the wrong places
     acc = pair_accuracy(match_errors(kp, kp, m0, np.eye(3)))

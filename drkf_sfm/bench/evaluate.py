@@ -24,7 +24,7 @@ from ..errors import UserError
 from .feature_store import FeatureStore, store_folder
 from .aerial_views import AerialConfig
 from .homography import SPLITS, Sequence, load_split, parse_dataset
-from .metrics import THRESHOLDS, MMAAccumulator, PairResult, match_errors, pair_accuracy
+from .metrics import THRESHOLDS, MMAAccumulator, PairResult, match_errors, pair_accuracy, rotation_deg
 from .tables import homography_table
 
 log = logging.getLogger(__name__)
@@ -71,7 +71,7 @@ def available_methods(features: str | None) -> list[str]:
 
     available = available_extractors()
     wanted = features.split(",") if features else list(TABLE_METHODS)
-    methods = [m for m in wanted if available.get(m, m.endswith(".pt"))]
+    methods = [m for m in wanted if available.get(split_method(m)[0], m.endswith(".pt"))]
     missing = [m for m in wanted if m not in methods]
     if missing:
         print(f"not available here (skipped): {', '.join(missing)}")
@@ -94,7 +94,8 @@ def resolve_methods(methods: Iterable[MethodSpec] | Mapping[str, Extractor], max
         from ..features import extractors  # imported here: a bench run with only callables needs no torch models
 
         try:
-            resolved.append((m, extractors.get_extractor(m, max_keypoints=max_keypoints, device=device)))
+            features, _ = split_method(m)
+            resolved.append((m, extractors.get_extractor(features, max_keypoints=max_keypoints, device=device)))
         except extractors.ExtractorUnavailable as e:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             print(f"skipping {m}: {msg}")
@@ -104,14 +105,34 @@ def resolve_methods(methods: Iterable[MethodSpec] | Mapping[str, Extractor], max
     return resolved, skipped
 
 
-def match_pair(f0: dict, f1: dict, matcher: Matcher) -> np.ndarray:
-    """Mutual-NN ``matches0`` (N0,) int64 with -1 for unmatched; no matches when a side is empty."""
+def match_pair(f0: dict, f1: dict, matcher: Matcher) -> tuple[np.ndarray, dict]:
+    """``matches0`` (N0,) int64 with -1 for unmatched (none when a side is empty) and what the
+    matcher reported of the pair (e.g. ``steer_power``)."""
     n0, n1 = len(f0["keypoints"]), len(f1["keypoints"])
     if n0 == 0 or n1 == 0:
-        return np.full(n0, -1, dtype=np.int64)
-    m0, _ = matcher(torch.from_numpy(f0["descriptors"]), torch.from_numpy(f1["descriptors"]))
-    m0 = m0.cpu().numpy() if isinstance(m0, torch.Tensor) else np.asarray(m0)
-    return m0.astype(np.int64).reshape(-1)
+        return np.full(n0, -1, dtype=np.int64), {}
+    out = matcher(torch.from_numpy(f0["descriptors"]), torch.from_numpy(f1["descriptors"]))
+    m0 = out[0].cpu().numpy() if isinstance(out[0], torch.Tensor) else np.asarray(out[0])
+    return m0.astype(np.int64).reshape(-1), dict(out[2]) if len(out) > 2 else {}
+
+
+def split_method(spec: str) -> tuple[str, str | None]:
+    """``FEATURES+MATCHER`` -> (features, matcher conf); plain ``FEATURES`` -> (it, None)."""
+    features, _, matcher = spec.partition("+")
+    return features, matcher or None
+
+
+def method_matcher(spec: str, default: Matcher) -> Matcher:
+    """The matcher of a method spec: ``default`` unless it names a matcher conf after ``+``;
+    a steered conf takes the features' shipped steerer."""
+    features, conf = split_method(spec)
+    if conf is None:
+        return default
+    from ..matching import confs as match_confs
+
+    full, matcher = match_confs.resolve(conf)
+    full, matcher = match_confs.bind_features(full, matcher, {"model": {"name": features}})
+    return matcher
 
 
 def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
@@ -179,6 +200,7 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
     }
     total_pairs = sum(info["n_pairs"] for info in split_info.values())
     for name, extractor in resolved:
+        pair_matcher = method_matcher(name, matcher)
         fingerprint = getattr(extractor, "fingerprint", None)
         store = FeatureStore(extractor, store_folder(cache_dir / "features", fingerprint)
                              if fingerprint else None)
@@ -202,10 +224,14 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
 
                     f1 = features(view.key, load_target)
                     H = holder["H"] if "H" in holder else seq.target(k)[1]
-                    m0 = match_pair(f0, f1, matcher)
+                    m0, info = match_pair(f0, f1, pair_matcher)
                     errors = match_errors(f0["keypoints"], f1["keypoints"], m0, H)
                     acc.add(PairResult(seq.name, str(k + 2), seq.group, pair_accuracy(errors, thresholds),
-                                       (len(f0["keypoints"]), len(f1["keypoints"])), int((m0 >= 0).sum())),
+                                       (len(f0["keypoints"]), len(f1["keypoints"])), int((m0 >= 0).sum()),
+                                       # at the keypoints' centroid: about the image centre
+                                       rotation_deg(H, tuple(np.mean(f0["keypoints"], 0)))
+                                       if len(f0["keypoints"]) else None,
+                                       info),
                             keys=(seq.reference.key, view.key))
                     bar.update(1)
             entry = acc.summary()
@@ -214,6 +240,7 @@ def evaluate(dataset_spec: str, splits: str | Iterable[str] = "both",
             groups = acc.summary_by_group()
             if groups:
                 entry["groups"] = groups
+            entry["rotation_bins"] = acc.summary_by_rotation()
             split_info[split]["methods"][name] = entry
             safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(name).stem if name.endswith(".pt") else name)
             write_json(output / f"pairs-{split}-{safe}.json", [p.to_dict() for p in acc.pairs], indent=None)

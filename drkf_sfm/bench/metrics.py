@@ -58,11 +58,26 @@ class PairResult:
     accuracy: np.ndarray  # (T,) fraction of correct matches per threshold
     n_keypoints: tuple[int, int]
     n_matches: int
+    rotation_deg: float | None = None  # in-plane rotation of the ground truth, [0, 360)
+    info: dict = field(default_factory=dict)  # what the matcher said of the pair (steer_power)
 
     def to_dict(self) -> dict:
-        return {"sequence": self.sequence, "target": self.target, "group": self.group,
-                "accuracy": [round(float(a), 6) for a in self.accuracy],
-                "n_keypoints": list(self.n_keypoints), "n_matches": self.n_matches}
+        out = {"sequence": self.sequence, "target": self.target, "group": self.group,
+               "accuracy": [round(float(a), 6) for a in self.accuracy],
+               "n_keypoints": list(self.n_keypoints), "n_matches": self.n_matches}
+        if self.rotation_deg is not None:
+            out["rotation_deg"] = round(float(self.rotation_deg), 2)
+        return {**out, **self.info}
+
+
+def rotation_deg(H: np.ndarray, centre: tuple[float, float]) -> float:
+    """In-plane rotation (degrees, [0, 360), counter-clockwise on screen is negative in image
+    coordinates) of homography ``H`` at reference pixel ``centre``, from its local Jacobian."""
+    c = np.array([centre], np.float64)
+    e = 1.0
+    p0, px, py = (project(H, c + d)[0] for d in ((0, 0), (e, 0), (0, e)))
+    j = np.stack([(px - p0) / e, (py - p0) / e], 1)  # columns: images of the x and y axes
+    return float(np.degrees(np.arctan2(j[1, 0] - j[0, 1], j[0, 0] + j[1, 1])) % 360.0)
 
 
 @dataclass
@@ -94,6 +109,7 @@ class MMAAccumulator:
             return {"n_pairs": 0, "mma": {str(t): 0.0 for t in self.thresholds},
                     "mean_keypoints": 0.0, "mean_matches": 0.0}
         acc = np.stack([p.accuracy for p in pairs]).mean(0)
+        at3 = self.thresholds.index(3) if 3 in self.thresholds else None
         counts = [n for k, n in self.image_keypoints.items()
                   if group is None or self.image_groups[k] == group]
         if not counts:  # pairs added without image keys: fall back to both images of each pair
@@ -103,7 +119,18 @@ class MMAAccumulator:
             "mma": {str(t): round(float(a), 6) for t, a in zip(self.thresholds, acc)},
             "mean_keypoints": round(float(np.mean(counts)), 2),
             "mean_matches": round(float(np.mean([p.n_matches for p in pairs])), 2),
+            **({"mean_correct_3px": round(float(np.mean([p.n_matches * p.accuracy[at3] for p in pairs])), 2)}
+               if at3 is not None else {}),
         }
+
+    def summary_by_rotation(self, width: int = 30) -> dict[str, dict]:
+        """``summary`` per ``width``-degree bin of the pairs' rotation ("0-30", ...), empty bins
+        left out; empty when no pair has a rotation."""
+        bins: dict[int, list[PairResult]] = {}
+        for p in self.pairs:
+            if p.rotation_deg is not None:
+                bins.setdefault(int(p.rotation_deg // width) * width, []).append(p)
+        return {f"{b}-{b + width}": self.summary(bins[b]) for b in sorted(bins)}
 
     def summary_by_group(self) -> dict[str, dict]:
         """``summary`` per group (HPatches ``i``/``v``); empty when there is only one group."""

@@ -155,8 +155,10 @@ def read_conf(file_or_path: H5Like) -> dict | None:
 
 # ---------------------------------------------------------------- matches
 
-def write_matches(h5file: H5Like, a: str, b: str, matches0, scores0) -> None:
-    """Write pair (a, b): ``matches0`` int32 (N0,) (-1 = none), ``matching_scores0`` float32."""
+def write_matches(h5file: H5Like, a: str, b: str, matches0, scores0,
+                  attrs: dict | None = None) -> None:
+    """Write pair (a, b): ``matches0`` int32 (N0,) (-1 = none), ``matching_scores0`` float32,
+    and ``attrs`` (numbers about the pair, e.g. ``steer_power``) on the pair's group."""
     f, close = handle(h5file, "a")
     try:
         m = np.asarray(matches0).reshape(-1)
@@ -166,6 +168,8 @@ def write_matches(h5file: H5Like, a: str, b: str, matches0, scores0) -> None:
         g = _replace_group(f, names_to_pair(a, b))
         g.create_dataset("matches0", data=m.astype(np.int32))
         g.create_dataset("matching_scores0", data=s)
+        for key, value in (attrs or {}).items():
+            g.attrs[key] = value
         g.attrs[DONE] = True
         f.flush()
     finally:

@@ -26,6 +26,12 @@ _NAMED: Mapping[str, tuple[str, Mapping[str, Any]]] = MappingProxyType({
                         MappingProxyType({"name": "mutual-nn", "ratio": 0.9})),
     "mutual-nn-dist": ("mutual nearest neighbours, L2 distance at most 0.7",
                        MappingProxyType({"name": "mutual-nn", "max_distance": 0.7})),
+    "mutual-nn-steered": ("mutual NN at every steerer power, the power with most matches",
+                          MappingProxyType({"name": "mutual-nn-steered"})),
+    "mutual-nn-steered-subset": ("steerer power chosen on 1,024 keypoints, then one mutual NN",
+                                 MappingProxyType({"name": "mutual-nn-steered", "mode": "subset"})),
+    "mutual-nn-steered-maxsim": ("mutual NN on the elementwise max of the steered similarities",
+                                 MappingProxyType({"name": "mutual-nn-steered", "mode": "max-sim"})),
 })
 
 
@@ -60,6 +66,18 @@ def resolve(conf: str | Mapping[str, Any] | None) -> tuple[dict, BaseMatcher]:
     full = {"output": str(conf.get("output") or output_name(matcher)),
             "model": {"name": matcher.name, **copy.deepcopy(matcher.conf)}}
     return full, matcher
+
+
+def bind_features(conf: dict, matcher: BaseMatcher, features_conf: Mapping | None
+                  ) -> tuple[dict, BaseMatcher]:
+    """(conf, matcher) with the settings that depend on the features (``bind_features``)
+    filled in from a features file's recorded conf, so the conf is complete on any worker."""
+    name = ((features_conf or {}).get("model") or {}).get("name")
+    changes = matcher.bind_features(str(name) if name else None)
+    if not changes:
+        return conf, matcher
+    model = {**conf["model"], **changes}
+    return resolve({"output": conf["output"], "model": model})
 
 
 def output_name(matcher: BaseMatcher) -> str:

@@ -73,7 +73,9 @@ def main(conf: str | Mapping[str, Any] | None, pairs: str | Path, features: str 
         raise UserError(f"features file {feature_path} does not exist")
     pair_list = read_pairs(pairs_path)
     dev = resolve_device(device)
-    recorded = confs.file_conf(conf, matcher, h5io.read_conf(feature_path))
+    features_conf = h5io.read_conf(feature_path)
+    conf, matcher = confs.bind_features(conf, matcher, features_conf)
+    recorded = confs.file_conf(conf, matcher, features_conf)
     with h5io.open_input(feature_path) as ff, \
             h5io.open_output(match_path, "matches", recorded, overwrite) as mf:
         todo, total = _todo(pair_list, set(h5io.list_names(ff)), mf)
@@ -84,29 +86,30 @@ def main(conf: str | Mapping[str, Any] | None, pairs: str | Path, features: str 
             from ..executor.tasks import match_results
 
             with logging_redirect_tqdm():
-                for a, b, m0, s0 in tqdm(match_results(executor, conf, feature_path, todo, device),
-                                         total=len(todo), unit="pair",
-                                         desc=f"match {matcher.name} ({executor.name})"):
-                    h5io.write_matches(mf, a, b, m0, s0)
+                for a, b, m0, s0, attrs in tqdm(match_results(executor, conf, feature_path, todo, device),
+                                                total=len(todo), unit="pair",
+                                                desc=f"match {matcher.name} ({executor.name})"):
+                    h5io.write_matches(mf, a, b, m0, s0, attrs)
             return match_path
         cache = _FeatureCache(ff, matcher, dev)
         jobs = ([(a, b, cache.get(a), cache.get(b))] for a, b in todo)  # read here, in order
         with logging_redirect_tqdm(), local_executor(workers, matcher.thread_safe, dev) as ex, \
                 tqdm(total=len(todo), desc=f"match {matcher.name}", unit="pair") as bar:
-            for a, b, m0, s0 in ordered(ex, _match_shard, jobs, matcher):
-                h5io.write_matches(mf, a, b, m0, s0)
+            for a, b, m0, s0, attrs in ordered(ex, _match_shard, jobs, matcher):
+                h5io.write_matches(mf, a, b, m0, s0, attrs)
                 bar.update(1)
     return match_path
 
 
 def _match_shard(jobs: Iterable[tuple[str, str, Features, Features]], matcher: BaseMatcher
-                 ) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
+                 ) -> list[tuple[str, str, np.ndarray, np.ndarray, dict]]:
     return [(a, b, *_numpy(*matcher.match(f0, f1))) for a, b, f0, f1 in jobs]
 
 
-def _numpy(m0: torch.Tensor, s0: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """matches.h5's dtypes: matches0 int32, matching_scores0 float32."""
-    return m0.cpu().numpy().astype(np.int32), s0.float().cpu().numpy()
+def _numpy(m0: torch.Tensor, s0: torch.Tensor, attrs: dict | None = None
+           ) -> tuple[np.ndarray, np.ndarray, dict]:
+    """matches.h5's dtypes: matches0 int32, matching_scores0 float32; the pair's attributes."""
+    return m0.cpu().numpy().astype(np.int32), s0.float().cpu().numpy(), dict(attrs or {})
 
 
 def _todo(pair_list: list[tuple[str, str]], have: set[str], mf) -> tuple[list, int]:

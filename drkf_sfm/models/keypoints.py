@@ -87,3 +87,13 @@ def extract_keypoints(
                 descriptors.new_zeros((0, descriptors.shape[1]))
         out.append({"keypoints": xy, "scores": vals, "descriptors": desc})
     return out
+
+
+def rot90_points(xy: torch.Tensor, k: int, width: int, height: int) -> torch.Tensor:
+    """Where pixel centres ``xy`` (N, 2) of a (height, width) image land after
+    ``torch.rot90(image, k, dims=(-2, -1))`` (counter-clockwise quarter turns)."""
+    x, y, w = xy[:, 0], xy[:, 1], width
+    for i in range(k % 4):
+        x, y = y, (w - 1) - x
+        w = height if i % 2 == 0 else width
+    return torch.stack([x, y], 1)

@@ -27,21 +27,11 @@ import torch
 import torch.nn.functional as F
 
 from ..atomic import atomic_path
-from ..models.keypoints import refine_subpixel, simple_nms
+from ..models.keypoints import refine_subpixel, rot90_points, simple_nms  # noqa: F401 (re-export)
 
 TEACHER_PEER = "aliked-n16rot"
 TEACHER_KEYPOINTS = 8192  # per 1200 x 900 photo: denser than inference, so every student cell sees some
 TEACHER_SCALES = (1.0, 0.6)  # the student's views span about 0.4-1.2 of a photo's size
-
-
-def rot90_points(xy: torch.Tensor, k: int, width: int, height: int) -> torch.Tensor:
-    """Where pixel centres ``xy`` (N, 2) of a (height, width) image land after
-    ``torch.rot90(image, k, dims=(-2, -1))`` (counter-clockwise quarter turns)."""
-    x, y, w = xy[:, 0], xy[:, 1], width
-    for i in range(k % 4):
-        x, y = y, (w - 1) - x
-        w = height if i % 2 == 0 else width
-    return torch.stack([x, y], 1)
 
 
 class MofaPeerTeacher:

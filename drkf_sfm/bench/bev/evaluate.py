@@ -272,7 +272,7 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
     """
     from tqdm import tqdm
 
-    from ..evaluate import default_matcher, match_pair, resolve_methods
+    from ..evaluate import default_matcher, match_pair, method_matcher, resolve_methods, split_method
 
     workers = cpu_count() if workers is None else workers
     if workers < 1:
@@ -315,7 +315,9 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
         fingerprint = getattr(extractor, "fingerprint", f"{name}-n{max_keypoints}")
         folder = store_folder(cache_root, fingerprint)
         cache = FeatureCache(extractor, folder, root)
-        scored = PairCache(folder, record_settings)
+        pair_matcher = method_matcher(name, matcher)
+        conf = split_method(name)[1]
+        scored = PairCache(folder, {**record_settings, "matcher_conf": conf} if conf else record_settings)
 
         def score(i: int) -> tuple[int, str, dict[str, Any], bool, tuple | None]:
             """(index, key, record, newly scored, what a match picture needs) of pair ``i``;
@@ -330,12 +332,13 @@ def evaluate(bev: str | Path, methods: Any = ("sift",), output: str | Path = "ou
             if rec is not None and not picture:
                 return i, key, rec, False, None
             f0, f1 = cache(p["image0"], c0["file"]), cache(p["image1"], c1["file"])
-            m0 = match_pair(f0, f1, matcher)
+            m0, info = match_pair(f0, f1, pair_matcher)
             depth0 = load_depth(depth_file) if depth_file else None
             new = rec is None
             if new:
                 rec, reproj = evaluate_pair(f0, f1, m0, c0, c1, size_of(p["image0"]),
                                             size_of(p["image1"]), depth0)
+                rec = {**rec, **info}
             elif picture:
                 reproj = match_reprojection(*matched_keypoints(f0, f1, m0), depth0, c0, c1)
             return i, key, rec, new, (f0, f1, m0, reproj) if picture else None

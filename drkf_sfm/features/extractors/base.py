@@ -107,6 +107,12 @@ class Extractor:
     def _extract(self, gray: np.ndarray) -> dict[str, np.ndarray]:
         raise NotImplementedError
 
+    def describe(self, gray: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+        """Unit descriptors (N, D) of the image at given pixel positions ``keypoints`` (N, 2)
+        (the extractor's own descriptor, not its detector); what fitting a steerer needs.
+        Extractors that cannot describe arbitrary points raise ``NotImplementedError``."""
+        raise NotImplementedError(f"{self.name} does not describe given points")
+
     @property
     def fingerprint(self) -> str:
         """Short id of what this extractor computes, for on-disk caches: name, budget and

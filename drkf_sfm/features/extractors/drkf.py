@@ -78,6 +78,17 @@ class ModelExtractor(Extractor):
         return finalize(kp, scores, desc, self.max_keypoints)
 
 
+    @torch.no_grad()
+    def describe(self, gray: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+        if self.upsample != 1.0 or not hasattr(self.model, "cfg"):
+            raise NotImplementedError(f"{self.name}: describing given points needs the plain "
+                                      "network at upsample 1 (not MOFA)")
+        image = torch.from_numpy(np.ascontiguousarray(gray)).to(self.device, torch.float32).div_(255.0)
+        maps = self.model.dense(image[None, None], grid=False)
+        xy = torch.from_numpy(np.asarray(keypoints, np.float32)).to(self.device)
+        return maps["describe"](xy[None])[0].t().cpu().numpy()
+
+
 def model_fingerprint(name: str, max_keypoints: int, upsample: float, digest: str,
                       settings: dict[str, Any] | None = None) -> str:
     """Cache id of a network extractor; non-default keypoint settings are part of it."""

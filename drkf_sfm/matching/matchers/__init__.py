@@ -27,6 +27,7 @@ logger = logging.getLogger(__name__)
 ENTRY_POINT_GROUP = "drkf_sfm.matchers"
 BUILTIN: Mapping[str, str] = MappingProxyType({
     "mutual-nn": "drkf_sfm.matching.matchers.mutual_nn:MutualNN",
+    "mutual-nn-steered": "drkf_sfm.matching.matchers.steered:SteeredMutualNN",
 })
 
 __all__ = ["BaseMatcher", "ENTRY_POINT_GROUP", "BUILTIN", "available_matchers",

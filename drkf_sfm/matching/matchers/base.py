@@ -70,13 +70,20 @@ class BaseMatcher:
         """Per-image work done once (the stage caches the result); default: as loaded."""
         return features
 
-    def match(self, data0: Features, data1: Features) -> tuple[torch.Tensor, torch.Tensor]:
+    def match(self, data0: Features, data1: Features) -> tuple:
         """``matches0`` int64 (N0,) (index into image 1, -1 for none) and ``scores0`` float32
-        (N0,) (0 where unmatched), on the device of ``data0``'s tensors."""
+        (N0,) (0 where unmatched), on the device of ``data0``'s tensors; optionally a third
+        item, a dict of numbers about the pair (e.g. ``steer_power``), stored as attributes of
+        the pair's group in matches.h5."""
         raise NotImplementedError
 
+    def bind_features(self, features_name: str | None) -> dict:
+        """Settings to change once the features are known (their extractor's name), e.g. a
+        steerer chosen by the features; default: none."""
+        return {}
+
     def __call__(self, desc0: torch.Tensor, desc1: torch.Tensor, **inputs: torch.Tensor
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
+                 ) -> tuple:
         """Match (N, D) and (M, D) descriptors; other inputs as ``keypoints0=...``, ``scores1=...``."""
         def side(desc, k):
             feats = {key[:-1]: v for key, v in inputs.items() if key.endswith(k)}

@@ -1,0 +1,134 @@
+"""Fitting a steerer to a fixed descriptor from exact quarter turns of training photos.
+
+Each photo I is turned by ``np.rot90`` (no resampling: the only difference between the four
+copies is the network's own response); the extractor's own top keypoints of I are described at
+their exact positions in all four copies, giving per point ``views[p, k] = desc(rot90^k I, x)``.
+A held-out split of the points (by photo, so no photo is on both sides) measures the fit: the
+cosine of ``S_k desc(I, x)`` with ``desc(rot90^k I, x)`` against the unsteered cosine.
+
+Two shapes: ``separate`` fits S_90, S_180 and S_270 each on its own turn; ``powers`` fits one
+S on every consecutive pair of turns (k -> k+1, 3 -> 0) and uses S^k. Two fits: orthogonal
+Procrustes (norm-preserving) and least squares.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..errors import UserError
+from ..models.keypoints import rot90_points
+from .steerer import Steerer
+
+log = logging.getLogger(__name__)
+
+METHODS = ("procrustes", "lstsq")
+SHAPES = ("separate", "powers")
+ORDER = 4
+MATCH_RADIUS = 1.0  # px: a detection-only extractor's point must be re-detected this close
+
+
+def describe_turns(extractor, gray: np.ndarray, max_points: int) -> np.ndarray:
+    """(P, 4, D): the extractor's top ``max_points`` keypoints of ``gray`` described in each
+    quarter turn of it at their exact turned positions. Extractors that cannot describe given
+    points keep only the points they re-detect within ``MATCH_RADIUS`` in every turn."""
+    h, w = gray.shape
+    feats = extractor(gray)
+    kp = feats["keypoints"][:max_points]
+    if len(kp) == 0:
+        return np.zeros((0, ORDER, extractor.descriptor_dim or 0), np.float32)
+    pts = torch.from_numpy(kp)
+    try:
+        views = [extractor.describe(np.ascontiguousarray(np.rot90(gray, k)),
+                                    rot90_points(pts, k, w, h).numpy()) for k in range(ORDER)]
+    except NotImplementedError:
+        views, keep = [feats["descriptors"][:max_points]], np.ones(len(kp), bool)
+        for k in range(1, ORDER):
+            other = extractor(np.ascontiguousarray(np.rot90(gray, k)))
+            target = rot90_points(pts, k, w, h).numpy()
+            d = np.linalg.norm(target[:, None] - other["keypoints"][None], axis=2)
+            j = d.argmin(1)
+            keep &= d[np.arange(len(kp)), j] <= MATCH_RADIUS
+            views.append(other["descriptors"][j])
+        views = [v[keep] for v in views]
+    return np.stack(views, 1).astype(np.float32)
+
+
+def collect(extractor, images: Iterable[Path], size: int = 1024, max_points: int = 1024,
+            progress: bool = True) -> list[np.ndarray]:
+    """``describe_turns`` of every photo (read gray, long side shrunk to ``size``)."""
+    from ..features.extract import resize_image
+    from ..features.images import read_image, to_uint8
+
+    out = []
+    for path in tqdm(list(images), desc=f"steerer data {extractor.name}", unit="photo",
+                     disable=not progress):
+        image = to_uint8(read_image(path))
+        gray = image if image.ndim == 2 else np.ascontiguousarray(image[..., :3].mean(2).astype(np.uint8))
+        out.append(describe_turns(extractor, resize_image(gray, size), max_points))
+    return out
+
+
+def fit_matrix(a: np.ndarray, b: np.ndarray, method: str = "procrustes") -> np.ndarray:
+    """S (D, D) with ``b ~ a @ S.T`` for rows of descriptors ``a``, ``b`` (N, D)."""
+    a64, b64 = a.astype(np.float64), b.astype(np.float64)
+    if method == "procrustes":
+        u, _, vt = np.linalg.svd(b64.T @ a64)
+        return (u @ vt).astype(np.float32)
+    if method == "lstsq":
+        return np.linalg.lstsq(a64, b64, rcond=None)[0].T.astype(np.float32)
+    raise UserError(f"unknown steerer fit {method!r}; choose from {', '.join(METHODS)}")
+
+
+def fit_matrices(views: np.ndarray, method: str = "procrustes", shape: str = "separate") -> np.ndarray:
+    """(4, D, D): identity, then the matrix of each quarter turn, from ``views`` (P, 4, D)."""
+    d = views.shape[2]
+    if shape == "separate":
+        mats = [fit_matrix(views[:, 0], views[:, k], method) for k in range(1, ORDER)]
+    elif shape == "powers":
+        a = np.concatenate([views[:, k] for k in range(ORDER)])
+        b = np.concatenate([views[:, (k + 1) % ORDER] for k in range(ORDER)])
+        s = fit_matrix(a, b, method).astype(np.float64)
+        mats = [np.linalg.matrix_power(s, k).astype(np.float32) for k in range(1, ORDER)]
+    else:
+        raise UserError(f"unknown steerer shape {shape!r}; choose from {', '.join(SHAPES)}")
+    return np.stack([np.eye(d, dtype=np.float32), *mats])
+
+
+def cosines(views: np.ndarray, matrices: np.ndarray | None) -> list[float]:
+    """Mean cosine of (steered) ``desc(I, x)`` with ``desc(rot90^k I, x)`` for k = 1, 2, 3."""
+    out = []
+    for k in range(1, ORDER):
+        a = views[:, 0] if matrices is None else views[:, 0] @ matrices[k].T
+        a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+        out.append(round(float((a * views[:, k]).sum(1).mean()), 4))
+    return out
+
+
+def fit(per_photo: list[np.ndarray], features: str, method: str = "procrustes",
+        shape: str = "separate", holdout: float = 0.2, seed: int = 0) -> tuple[Steerer, dict]:
+    """A steerer fitted on a ``1 - holdout`` share of the photos, scored on the rest."""
+    photos = [v for v in per_photo if len(v)]
+    if len(photos) < 2:
+        raise UserError("fitting a steerer needs points from at least 2 photos")
+    order = np.random.default_rng(seed).permutation(len(photos))
+    n_test = min(len(photos) - 1, max(1, round(holdout * len(photos))))
+    test = np.concatenate([photos[i] for i in order[:n_test]])
+    train = np.concatenate([photos[i] for i in order[n_test:]])
+    if len(train) < 2 * train.shape[2]:
+        raise UserError(f"{len(train)} points are too few to fit a {train.shape[2]}-dimensional "
+                        "steerer; give more photos")
+    mats = fit_matrices(train, method, shape)
+    s4 = np.linalg.matrix_power(mats[1].astype(np.float64), ORDER)
+    report = {"method": method, "shape": shape, "photos_fit": len(photos) - n_test,
+              "photos_held_out": n_test, "points_fit": int(len(train)), "points_held_out": int(len(test)),
+              "turns_deg": [90, 180, 270],
+              "cosine_unsteered": cosines(test, None), "cosine_steered": cosines(test, mats),
+              "cosine_steered_fit_points": cosines(train, mats),
+              "s90_to_the_4_max_deviation_from_identity": round(float(np.abs(s4 - np.eye(len(s4))).max()), 4)}
+    return Steerer(mats, features, {"fit": report}), report
