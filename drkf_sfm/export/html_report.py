@@ -32,7 +32,8 @@ h1{font-size:1.5em;margin-bottom:0} h2{margin-top:1.8em;border-bottom:1px solid 
 td,th{padding:3px 10px;border-bottom:1px solid #eee;text-align:left} td.n{text-align:right}
 .cards{display:flex;flex-wrap:wrap;gap:10px;margin:12px 0}
 .card{background:#f4f6f8;border-radius:6px;padding:8px 14px;min-width:120px}
-.card b{display:block;font-size:1.5em} .bad{color:#c0392b} .ok{color:#1e7d32}
+.card b{display:block;font-size:1.5em} .bad{color:#c0392b} .ok{color:#1e7d32} .warn{color:#b26a00}
+.verdict{font-size:1.3em;padding:8px 12px;border-radius:6px;background:#f4f6f8}
 img{max-width:100%} #viewer{width:100%;height:520px;border:1px solid #ccc;cursor:grab;touch-action:none}
 .scroll{max-height:420px;overflow:auto}
 """
@@ -76,6 +77,22 @@ def _cards(survey: Survey) -> str:
                 "images") else ' class="bad"'
         out.append(f'<div class="card">{_e(label)}<b data-key="{key}"{cls}>{_e(value)}</b></div>')
     return '<div class="cards">' + "".join(out) + "</div>"
+
+
+def _verdict(survey: Survey) -> str:
+    """The verdict first, then every check with its thresholds (report.json ``verdict``)."""
+    v = survey.report.get("verdict")
+    if not v:
+        return ""
+    cls = {"good": "ok", "suspect": "warn", "failed": "bad"}.get(v["verdict"], "bad")
+    head = (f'<p class="verdict {cls}" data-verdict="{_e(v["verdict"])}"><b>Verdict: '
+            f'{_e(v["verdict"].upper())}</b> &mdash; {_e(v["registered_consistent"])} of '
+            f'{_e(survey.report.get("images"))} photos placed consistently with their GPS</p>')
+    reasons = "".join(f'<p class="{cls}">{_e(r)}</p>' for r in v.get("reasons") or [])
+    rows = [[c["what"], c["value"], c["suspect_if"], c["failed_if"], c["status"]] for c in v.get("checks") or []]
+    off = [[n, why] for n, why in (v.get("inconsistent") or {}).items()]
+    return (head + reasons + _table(["check", "value", "suspect if", "failed if", "status"], rows, {1})
+            + (_table(["photo not counted as placed", "why"], off) if off else ""))
 
 
 def _warnings(survey: Survey) -> str:
@@ -209,6 +226,7 @@ def build(survey: Survey, files: list[str] = ()) -> str:
         f"<h1>Survey report: {_e(survey.output_dir.name)}</h1>",
         f'<p class="sub">drkf-sfm {_e(__version__)}, written {_e(now)}'
         + (f", features {_e(settings.get('features'))}" if settings else "") + "</p>",
+        _verdict(survey),
         "<h2>Summary</h2>", _cards(survey), _warnings(survey),
         "<h2>Geo-registration</h2>", _georef(survey),
         "<h2>Time per stage</h2>", _timings(survey),

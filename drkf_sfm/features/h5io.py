@@ -177,6 +177,19 @@ def write_matches(h5file: H5Like, a: str, b: str, matches0, scores0,
             f.close()
 
 
+def pair_attribute_counts(path: str | Path, name: str) -> dict[str, int]:
+    """How many pairs of a matches file carry each value of attribute ``name`` (e.g. the
+    steered matcher's ``steer_power``), as {str(value): count}; empty when none has it."""
+    counts: dict[str, int] = {}
+    with h5py.File(path, "r") as f:
+        def visit(_, item) -> None:
+            if isinstance(item, h5py.Group) and name in item.attrs and "matches0" in item:
+                key = str(item.attrs[name])
+                counts[key] = counts.get(key, 0) + 1
+        f.visititems(visit)
+    return dict(sorted(counts.items()))
+
+
 def find_pair(f: h5py.File, a: str, b: str) -> tuple[str, bool] | None:
     """(key, reversed) of pair (a, b) stored in any order or separator, else None."""
     strict = is_drkf(f)

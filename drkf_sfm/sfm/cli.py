@@ -42,12 +42,48 @@ def _add_vertical(p: argparse.ArgumentParser) -> None:
                         "levels nadir surveys (default)")
 
 
+EXIT_CODES = """exit status:
+  0  verdict good or suspect (suspect: look at report.html before trusting the map)
+  1  no model could be built
+  2  a user error (bad input or options), printed as one line
+  3  verdict failed: a model was built but its checks say it is wrong (with --keep-going: 0)
+  130 interrupted (run the same command again to continue)
+the verdict and its checks: report.json "verdict", docs/robustness.md"""
+
+
+def _add_keep_going(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--keep-going", action="store_true",
+                   help="exit 0 even when the verdict is 'failed' (the report still says so)")
+
+
+def _finish(command: str, output_dir: Path, fallback: str) -> int:
+    """Print the verdict as the run's last lines; the exit status it implies."""
+    import json
+
+    try:
+        rep = json.loads((output_dir / "report.json").read_text())
+    except (OSError, ValueError):
+        print(f"drkf-sfm {command}: {fallback}")
+        return 0
+    from .verdict import FAILED, summary_line
+
+    v = rep.get("verdict")
+    print(f"{rep.get('diagnosis') or fallback}")
+    if v:
+        print(summary_line(v, int(rep.get("images", 0))))
+        for reason in v["reasons"][1:]:
+            print(f"  also: {reason}")
+        return 3 if v["verdict"] == FAILED else 0
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the SfM sub-commands to the ``drkf-sfm`` parser."""
     p = subparsers.add_parser(
         "reconstruct", help="photos -> geo-registered COLMAP model (all stages)",
         description="Extract features, pair, match, import into COLMAP, map, geo-register "
-                    "to EXIF GPS and write a report. Re-run the same command to continue.")
+                    "to EXIF GPS and write a report. Re-run the same command to continue.",
+        epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("images", type=Path, help="folder of photos")
     p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
     p.add_argument("--features", default=DEFAULT_FEATURES,
@@ -75,6 +111,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_common(p)
     _add_vertical(p)
     _add_hold_focal(p)
+    _add_keep_going(p)
     p.set_defaults(func=_reconstruct)
 
     p = subparsers.add_parser(
@@ -93,7 +130,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "map", help="COLMAP database -> model, geo-registration and report",
         description="Mapping (incremental, global or hierarchical) of a database made by "
                     "'import', then geo-registration to EXIF GPS, report.json and the survey "
-                    "outputs.")
+                    "outputs.",
+        epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("images", type=Path, help="folder of photos")
     p.add_argument("--database", type=Path, required=True)
     p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
@@ -109,6 +147,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
     _add_vertical(p)
     _add_hold_focal(p)
+    _add_keep_going(p)
     p.set_defaults(func=_map)
 
 
@@ -125,22 +164,12 @@ def _reconstruct(args: argparse.Namespace) -> int:
         mapper=args.mapper, mapper_options=_parse_options(args.mapper_option),
         hold_focal=args.hold_focal, executor=args.executor, cluster=args.cluster)
     rec = reconstruct.main(conf, args.images, args.output)
-    line = _diagnosis(args.output)
     if rec is None:
         print("drkf-sfm reconstruct: no model could be built; see report.json")
         return 1
-    print(f"{line or str(rec.num_reg_images()) + ' images registered'}, {rec.num_points3D()} points "
-          f"-> {args.output / 'sparse' / '0'}")
-    return 0
-
-
-def _diagnosis(output_dir: Path) -> str:
-    import json
-
-    try:
-        return json.loads((output_dir / "report.json").read_text()).get("diagnosis", "")
-    except (OSError, ValueError):
-        return ""
+    status = _finish("reconstruct", args.output, f"{rec.num_reg_images()} images registered, "
+                     f"{rec.num_points3D()} points -> {args.output / 'sparse' / '0'}")
+    return 0 if args.keep_going else status
 
 
 def _parse_options(items: list[str]) -> dict:
@@ -200,6 +229,6 @@ def _map(args: argparse.Namespace) -> int:
     if rec is None:
         print("drkf-sfm map: no model could be built")
         return 1
-    print(f"{rec.num_reg_images()} images registered, {rec.num_points3D()} points -> "
-          f"{out / 'sparse' / '0'}")
-    return 0
+    status = _finish("map", out, f"{rec.num_reg_images()} images registered, "
+                     f"{rec.num_points3D()} points -> {out / 'sparse' / '0'}")
+    return 0 if args.keep_going else status

@@ -113,6 +113,7 @@ class GeoResult:
     gps_enu: dict[str, np.ndarray] = field(default_factory=dict)
     vertical: str = ""
     nadir_tilt_deg: float | None = None   # mean viewing direction vs straight down
+    shared_view: bool = False              # nearly all cameras look the same way (a block)
 
     def stats(self) -> dict[str, Any]:
         if not self.residuals:
@@ -147,6 +148,7 @@ class GeoResult:
             d["num_inliers"] = self.num_inliers
             d["vertical"] = self.vertical
             d["mean_view_tilt_from_nadir_deg"] = self.nadir_tilt_deg
+            d["cameras_share_view_direction"] = self.shared_view
         if self.residuals:
             d["residuals"] = self.stats()
             d["per_image"] = {n: {"horizontal_m": h, "vertical_m": v}
@@ -334,6 +336,7 @@ def georegister(rec: pycolmap.Reconstruction, gps: Mapping[str, LLA | None],
     views = np.array([rec.find_image_with_name(n).viewing_direction() for n in names])
     result.nadir_tilt_deg = float(np.degrees(np.arccos(np.clip(
         -views.mean(axis=0)[2] / np.linalg.norm(views.mean(axis=0)), -1, 1))))
+    result.shared_view = nadir_down(rec, names) is not None
     return result
 
 

@@ -30,6 +30,7 @@ from ..errors import UserError
 from ..features import h5io
 from ..features.images import image_names
 from . import camera_model as camera_models
+from . import verdict
 from . import database, georef, mapping, report
 from .output_folder import output_lock, prepare_output
 from .stages import Stages, digest, file_digest
@@ -104,7 +105,8 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                      settings: Mapping[str, Any] | None = None,
                      mapper_options: Mapping[str, Any] | None = None,
                      mapper: str = "incremental", camera_model: str | None = None,
-                     hold_focal: bool = False) -> pycolmap.Reconstruction | None:
+                     hold_focal: bool = False,
+                     gps_sigma_h: float = database.DEFAULT_GPS_STD[0]) -> pycolmap.Reconstruction | None:
     """Map (unless ``skip_mapping`` and a model exists), geo-register, write the report.
 
     ``camera_model="auto"``: the database holds SIMPLE_RADIAL cameras; after mapping the model
@@ -169,9 +171,13 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         report.write_ply(rec, output_dir)
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
     for key in ("mapping_focal", "camera_model", "focal_vs_prior", "warnings", "rescue",
-                "dropped_far_from_gps"):
+                "dropped_far_from_gps", "steering"):
         if key in timer.data:
             rep[key] = timer.data[key]
+    shared = bool((rep.get("georegistration") or {}).get("cameras_share_view_direction"))
+    rep = {"verdict": verdict.decide(rep, gps_sigma_h, shared), **rep}  # first in the file
+    for line in rep["verdict"]["reasons"]:
+        logger.warning("[verdict] %s: %s", rep["verdict"]["verdict"], line)
     report.write_json(output_dir / "report.json", rep)
     logger.info("[report] %s", output_dir / "report.json")
     export.write_all(output_dir, image_dir=image_dir)  # LAS, GeoJSON, KML, PNG, HTML; lists
@@ -280,7 +286,7 @@ class _Run:
                                stages=self.stages, settings=self.settings,
                                mapper_options=self.conf.mapper_options,
                                mapper=self.conf.mapper, camera_model=self.conf.camera_model,
-                               hold_focal=self.conf.hold_focal)
+                               hold_focal=self.conf.hold_focal, gps_sigma_h=self.conf.gps_std[0])
         if rec is not None:
             self.stages.mark("map", key)
         return rec
@@ -353,6 +359,11 @@ class _Run:
             device=self.conf.device, overwrite=self.conf.overwrite, executor=self.executor()),
             outputs=[self.paths["matches"]],
             message=f"{len(read_pairs(self.paths['pairs']))} pairs")
+        steering = h5io.pair_attribute_counts(self.paths["matches"], "steer_power")
+        if steering:  # a steered matcher: which quarter turn each pair was matched at
+            self.stages.data["steering"] = {"pairs_per_power": steering}
+        else:
+            self.stages.data.pop("steering", None)
 
     def import_(self, survey: Survey, priors: bool) -> None:
         c = self.conf
