@@ -99,3 +99,25 @@ def test_failed_verdict_exits_3_unless_keep_going(run, tmp_path, monkeypatch, ca
     report["verdict"] = verdict.decide(_real(run), SIGMA, True)
     (out / "report.json").write_text(json.dumps(report))
     assert sfm_cli._finish("map", out, "x") == 0
+
+
+def test_the_map_stage_stops_at_its_time_limit_and_says_so(run, tmp_path):
+    import time
+
+    out = tmp_path / "limited"
+    start = time.monotonic()
+    code = cli.main(["map", str(run["images"]), "--database", str(run["out"] / "database.db"),
+                     "--output", str(out), "--map-time-limit", "1", "--keep-going"])
+    assert code == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["map_time_limit"] == {"limit_s": 1.0, "reached": True}
+    assert report["verdict"]["verdict"] in (verdict.SUSPECT, verdict.FAILED)
+    assert any("time limit" in r for r in report["verdict"]["reasons"])
+    assert report["timings_s"]["map"] < 15 and time.monotonic() - start < 120
+
+
+def test_the_default_time_limit_is_recorded(run):
+    from drkf_sfm.sfm import mapping
+
+    limit = _real(run)["map_time_limit"]
+    assert limit == {"limit_s": mapping.default_time_limit(len(run["rec"].images)), "reached": False}

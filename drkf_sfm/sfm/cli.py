@@ -54,6 +54,9 @@ the verdict and its checks: report.json "verdict", docs/robustness.md"""
 def _add_keep_going(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-going", action="store_true",
                    help="exit 0 even when the verdict is 'failed' (the report still says so)")
+    p.add_argument("--map-time-limit", type=float, default=None, metavar="SECONDS",
+                   help="stop mapping (every pass included) after this long and keep the model "
+                        "built so far (default: 20 s + 4 s a photo; 0: no limit)")
 
 
 def _finish(command: str, output_dir: Path, fallback: str) -> int:
@@ -162,7 +165,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
         camera_mode=args.camera_mode, camera_model=args.camera_model,
         gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical,
         mapper=args.mapper, mapper_options=_parse_options(args.mapper_option),
-        hold_focal=args.hold_focal, executor=args.executor, cluster=args.cluster)
+        hold_focal=args.hold_focal, executor=args.executor, cluster=args.cluster,
+        map_time_limit=args.map_time_limit)
     rec = reconstruct.main(conf, args.images, args.output)
     if rec is None:
         print("drkf-sfm reconstruct: no model could be built; see report.json")
@@ -225,7 +229,8 @@ def _map(args: argparse.Namespace) -> int:
                                            mapper_options=_parse_options(args.mapper_option),
                                            camera_model=None if args.camera_model == "keep"
                                            else args.camera_model,
-                                           hold_focal=args.hold_focal)
+                                           hold_focal=args.hold_focal,
+                                           time_limit_s=args.map_time_limit)
     if rec is None:
         print("drkf-sfm map: no model could be built")
         return 1

@@ -11,8 +11,10 @@ three end in the same ENU frame.
 from __future__ import annotations
 
 import logging
+import math
 import shutil
 import threading
+import time
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -27,6 +29,11 @@ from .database import set_colmap_verbosity
 logger = logging.getLogger(__name__)
 
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin")
+# The map stage's default time limit (all passes, re-maps included): pycolmap's own SIFT
+# pipeline took 22 s for 11 photos and about 250 s for 75 on these machines; 20 s + 4 s a photo
+# stays within 3x that (66 s, 750 s) and about twice our usual mapping time (docs/robustness.md).
+MAP_TIME_BASE_S = 20.0
+MAP_TIME_PER_IMAGE_S = 4.0
 MAPPERS = ("incremental", "global", "hierarchical")
 # Global bundle adjustment on a subset of the points that still covers every image (COLMAP's
 # ba_global_ignore_redundant_points3D): about half the mapping time with priors, the same photos
@@ -139,26 +146,63 @@ def check_mapper(mapper: str) -> str:
     return mapper
 
 
+class Deadline:
+    """The map stage's time limit, shared by every mapping pass of a run (a re-map and the
+    second pass included): each incremental pass gets the time left as COLMAP's
+    ``max_runtime_seconds``, which stops the mapper and keeps the models built so far."""
+
+    def __init__(self, limit_s: float | None):
+        self.limit_s = limit_s if limit_s and limit_s > 0 else None
+        self.end = time.monotonic() + self.limit_s if self.limit_s else None
+        self.reached = False
+
+    def left(self) -> int | None:
+        """Whole seconds left (at least 1), or None without a limit."""
+        if self.end is None:
+            return None
+        return max(1, math.ceil(self.end - time.monotonic()))
+
+    def passed(self) -> bool:
+        # COLMAP checks its limit in whole seconds between images: within a second (or a tenth
+        # of a short limit) of the end counts as reached
+        if self.end is not None and time.monotonic() >= self.end - min(1.0, 0.1 * self.limit_s):
+            self.reached = True
+        return self.reached
+
+    def note(self) -> dict[str, Any]:
+        return {"limit_s": self.limit_s, "reached": self.reached}
+
+
+def default_time_limit(num_images: int) -> float:
+    """The map stage's default limit: ``MAP_TIME_BASE_S`` + ``MAP_TIME_PER_IMAGE_S`` a photo."""
+    return MAP_TIME_BASE_S + MAP_TIME_PER_IMAGE_S * num_images
+
+
 def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
                  random_seed: int, num_threads: int, options: Mapping[str, Any],
                  num_images: int, input_path: Path | None = None,
-                 fixed_focal: bool = False) -> dict:
+                 fixed_focal: bool = False, deadline: Deadline | None = None) -> dict:
     pipeline = pycolmap.IncrementalPipelineOptions(
         num_threads=num_threads, random_seed=random_seed,
         use_prior_position=use_priors,
         use_robust_loss_on_prior_position=use_priors)
-    set_options(pipeline, {**incremental_defaults(fixed_focal), **options})
+    left = deadline.left() if deadline is not None else None
+    limit = {"max_runtime_seconds": left} if left is not None else {}
+    set_options(pipeline, {**incremental_defaults(fixed_focal), **limit, **options})
     with _Progress(num_images) as progress, logging_redirect_tqdm():
         return pycolmap.incremental_mapping(
             str(database_path), str(image_dir), str(work), options=pipeline,
             input_path=str(input_path or ""),
             initial_image_pair_callback=progress.initial_pair,
             next_image_callback=progress.next_image)
+        if deadline is not None:
+            deadline.passed()
 
 
 def _global(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
             random_seed: int, num_threads: int, options: Mapping[str, Any],
-            num_images: int, fixed_focal: bool = False) -> dict:
+            num_images: int, fixed_focal: bool = False, deadline: Deadline | None = None) -> dict:
+    # pycolmap's global pipeline has no runtime limit: the deadline cannot stop it
     if use_priors:
         logger.info("[map] the global mapper takes no GPS priors (pycolmap %s); the model is "
                     "geo-registered to GPS afterwards", pycolmap.__version__)
@@ -171,10 +215,12 @@ def _global(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
 
 def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
                   random_seed: int, num_threads: int, options: Mapping[str, Any],
-                  num_images: int, fixed_focal: bool = False) -> dict:
+                  num_images: int, fixed_focal: bool = False, deadline: Deadline | None = None) -> dict:
     pipeline = pycolmap.HierarchicalPipelineOptions(num_threads=num_threads)
     inc = pipeline.incremental_options
     inc.random_seed, inc.num_threads = random_seed, num_threads
+    if deadline is not None and deadline.left() is not None:
+        inc.max_runtime_seconds = deadline.left()  # per cluster: an upper bound, not the total
     inc.use_prior_position = inc.use_robust_loss_on_prior_position = use_priors
     set_options(inc, incremental_defaults(fixed_focal))
     set_options(pipeline, hierarchical_options(pipeline, options),
@@ -242,8 +288,8 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
                 use_priors: bool = True, random_seed: int = 0, num_threads: int = 2,
                 verbose: bool = False, options: Mapping[str, Any] | None = None,
                 mapper: str = "incremental", rescue: bool = True,
-                notes: dict[str, Any] | None = None, hold_focal: bool = False
-                ) -> pycolmap.Reconstruction | None:
+                notes: dict[str, Any] | None = None, hold_focal: bool = False,
+                deadline: Deadline | None = None) -> pycolmap.Reconstruction | None:
     """Map with ``mapper`` (``MAPPERS``); writes the largest model to ``model_dir`` and
     returns it.
 
@@ -258,6 +304,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     (``sfm.rescue``); its decision goes to ``notes["rescue"]``. ``hold_focal``: the caller
     refines the lens afterwards, so the focal may stay at its EXIF prior while mapping
     (``FIXED_FOCAL``, ``holds_focal``); what was done goes to ``notes["mapping_focal"]``.
+    ``deadline``: the stage's time limit (``Deadline``); past it no further pass starts.
     """
     check_mapper(mapper)
     set_colmap_verbosity(verbose)
@@ -278,8 +325,9 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
                                               hold_focal)
     models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
                                          random_seed, num_threads, options or {}, num_images,
-                                         fixed_focal=fixed_focal))
-    if not models and rescue and mapper == "incremental":
+                                         fixed_focal=fixed_focal, deadline=deadline))
+    out_of_time = deadline is not None and deadline.passed()
+    if not models and rescue and mapper == "incremental" and not out_of_time:
         logger.info("[map] no initial pair found; trying once more with a relaxed initial pair "
                     "(%s)", ", ".join(f"{k}={v}" for k, v in rescue_pass.RELAXED_INIT.items()))
         shutil.rmtree(work, ignore_errors=True)
@@ -287,7 +335,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         models = _non_empty(_incremental(Path(database_path), Path(image_dir), work, use_priors,
                                          random_seed, num_threads,
                                          {**rescue_pass.RELAXED_INIT, **(options or {})},
-                                         num_images, fixed_focal=fixed_focal))
+                                         num_images, fixed_focal=fixed_focal, deadline=deadline))
         if notes is not None:
             notes["rescue"] = {"tried": True, "relaxed": rescue_pass.RELAXED_INIT,
                                "kept": "relaxed initial pair" if models else "none",
@@ -304,7 +352,10 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         for k, m in models.items():  # global/hierarchical return models without writing them
             if not (work / str(k)).is_dir():
                 write_model(m, work / str(k))
-    if rescue and mapper in RESCUED and rec.num_reg_images() < num_images:
+    if deadline is not None and deadline.passed():
+        logger.warning("[map] the map stage's time limit (%.0f s) was reached: the model built "
+                       "so far is kept and no further pass starts (--map-time-limit)", deadline.limit_s)
+    elif rescue and mapper in RESCUED and rec.num_reg_images() < num_images:
         inc_options = dict(options or {}) if mapper == "incremental" else incremental_part(
             options or {})
         first_dir, second = work / "first", work / "second"
@@ -315,7 +366,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
             lambda out, opts, start: _incremental(Path(database_path), Path(image_dir), out,
                                                   use_priors, random_seed, num_threads, opts,
                                                   num_images, input_path=start,
-                                                  fixed_focal=fixed_focal),
+                                                  fixed_focal=fixed_focal, deadline=deadline),
             inc_options)
         shutil.rmtree(first_dir)  # the kept model is written to model_dir below
         shutil.rmtree(second)

@@ -69,6 +69,8 @@ class ReconstructConf:
     # refinement frees it (mapping.FIXED_FOCAL). Off by default: faster on small surveys, but a
     # 2,000-photo flat block came out domed (docs/results.md, "The focal and the dome").
     hold_focal: bool = False
+    # seconds for the map stage, every pass included; None: mapping.default_time_limit, 0: none
+    map_time_limit: float | None = None
     executor: str = "local"  # local | dask | ray: where extraction and matching compute
     cluster: str | None = None  # the Dask scheduler / Ray head; None: a local cluster
     device: str = "auto"
@@ -106,11 +108,13 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                      mapper_options: Mapping[str, Any] | None = None,
                      mapper: str = "incremental", camera_model: str | None = None,
                      hold_focal: bool = False,
-                     gps_sigma_h: float = database.DEFAULT_GPS_STD[0]) -> pycolmap.Reconstruction | None:
+                     gps_sigma_h: float = database.DEFAULT_GPS_STD[0],
+                     time_limit_s: float | None = None) -> pycolmap.Reconstruction | None:
     """Map (unless ``skip_mapping`` and a model exists), geo-register, write the report.
 
     ``camera_model="auto"``: the database holds SIMPLE_RADIAL cameras; after mapping the model
-    is refined under OPENCV where that is safe (``camera_model.refine``)."""
+    is refined under OPENCV where that is safe (``camera_model.refine``). ``time_limit_s``
+    bounds the mapping passes together (None: ``mapping.default_time_limit``; 0: no limit)."""
     output_dir = Path(output_dir)
     model_dir = output_dir / "sparse" / "0"
     timer = stages or Stages(output_dir)
@@ -122,15 +126,20 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         for key in ("rescue", "mapping_focal", "camera_model", "dropped_far_from_gps"):
             timer.data.pop(key, None)
         auto = camera_model == camera_models.AUTO
+        with pycolmap.Database.open(str(database_path)) as db:
+            num_db_images = db.num_images()
+        deadline = mapping.Deadline(mapping.default_time_limit(num_db_images)
+                                    if time_limit_s is None else time_limit_s)
 
         def map_once(options: Mapping[str, Any] | None) -> pycolmap.Reconstruction | None:
             with timer.timed("map"):
                 return mapping.run_mapping(database_path, image_dir, model_dir,
                                            use_priors=use_priors, verbose=verbose,
                                            options=options, mapper=mapper, notes=timer.data,
-                                           hold_focal=auto and hold_focal)
+                                           hold_focal=auto and hold_focal, deadline=deadline)
 
         rec = camera_models.map_and_refine(map_once, mapper_options, timer, refine_lens=auto)
+        timer.data["map_time_limit"] = deadline.note()
         if rec is not None and auto:
             mapping.write_model(rec, model_dir)  # the refined lens
         timer.data.pop("focal_vs_prior", None)
@@ -171,7 +180,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         report.write_ply(rec, output_dir)
     rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
     for key in ("mapping_focal", "camera_model", "focal_vs_prior", "warnings", "rescue",
-                "dropped_far_from_gps", "steering"):
+                "dropped_far_from_gps", "steering", "map_time_limit"):
         if key in timer.data:
             rep[key] = timer.data[key]
     shared = bool((rep.get("georegistration") or {}).get("cameras_share_view_direction"))
@@ -286,7 +295,8 @@ class _Run:
                                stages=self.stages, settings=self.settings,
                                mapper_options=self.conf.mapper_options,
                                mapper=self.conf.mapper, camera_model=self.conf.camera_model,
-                               hold_focal=self.conf.hold_focal, gps_sigma_h=self.conf.gps_std[0])
+                               hold_focal=self.conf.hold_focal, gps_sigma_h=self.conf.gps_std[0],
+                               time_limit_s=self.conf.map_time_limit)
         if rec is not None:
             self.stages.mark("map", key)
         return rec

@@ -114,6 +114,11 @@ def decide(report: Mapping[str, Any], sigma_h: float, nadir_block: bool) -> dict
             reasons.append(f"{c.what}: {values[c.name]:.3g} ({status}: "
                            f"{'above' if c.above else 'below'} {c.failed if status == FAILED else c.suspect:g})")
         worst = max(worst, status, key=_RANK.__getitem__)
+    limit = report.get("map_time_limit") or {}
+    if limit.get("reached"):
+        reasons.append(f"mapping stopped at its time limit ({limit['limit_s']:.0f} s): the model "
+                       "is what was built by then")
+        worst = max(worst, SUSPECT, key=_RANK.__getitem__)
     ok, off = consistent_photos(report, sigma_h)
     geo = report.get("georegistration") or {}
     placed = len(ok) + max(0, int(report["registered"]) - len(geo.get("per_image") or {})) \
