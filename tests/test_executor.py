@@ -60,13 +60,11 @@ def test_cluster_run_equals_local_run_byte_for_byte(local_run, cluster, tmp_path
 
 def test_killed_worker_shard_is_redone_and_resume_works(local_run, cluster, tmp_path,
                                                         monkeypatch):
-    from drkf_sfm.executor import tasks
-
     root, images = local_run
     names = sorted(p.name for p in images.glob("*.jpg"))
     # resume: a local run stopped after 3 images, continued on the cluster
     extract.main("sift", images, tmp_path / "features.h5", image_list=names[:3], **FEATURES)
-    monkeypatch.setattr(tasks, "EXTRACT_SHARD", 1)
+    monkeypatch.setattr(extract, "EXTRACT_SHARD", 1)
     write, killed = h5io.write_features, []
 
     def write_then_kill(*args, **kwargs):

@@ -78,3 +78,39 @@ def test_every_folder_says_what_it_owns():
     for init in PACKAGE.rglob("__init__.py"):
         doc = ast.get_docstring(ast.parse(init.read_text()))
         assert doc and len(doc.split()) >= 8, f"{init.relative_to(PACKAGE.parent)} has no docstring"
+
+
+def test_no_private_names_imported_across_packages():
+    """``from drkf_sfm.a.b import _x`` only inside package ``drkf_sfm.a``: a private helper
+    another package needs is a public function of its module, or lives where both import it."""
+    modules = _modules()
+    crossing = []
+    for name, path in modules.items():
+        is_pkg = path.name == "__init__.py"
+        base = name.split(".") if is_pkg else name.split(".")[:-1]
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            if node.level:
+                target = ".".join(base[: len(base) - node.level + 1] + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if not target.startswith("drkf_sfm"):
+                continue
+            for alias in node.names:
+                private = alias.name.startswith("_") and not alias.name.startswith("__")
+                if private and target.split(".")[:2] != name.split(".")[:2]:
+                    crossing.append(f"{name} imports {target}.{alias.name}")
+    assert not crossing, crossing
+
+
+def test_the_executor_imports_no_stage():
+    """The executor runs the callables it is handed; it imports neither features nor matching."""
+    modules = _modules()
+    for name, path in modules.items():
+        if not name.startswith("drkf_sfm.executor"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                target = ("." * node.level) + (node.module or "")
+                assert "features" not in target and "matching" not in target, (name, target)

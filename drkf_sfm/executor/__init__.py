@@ -9,6 +9,11 @@ worker is recomputed by the engine (Dask reschedules the tasks of a dead worker,
 them). A remote cluster must see the image folder and
 features.h5 under the same paths (a shared file system).
 
+The executor knows nothing of features or matching: a stage hands it the stage's own shard
+function (``features.extract.extract_shard``, ``matching.match.match_shard``, module-level so
+the engines pickle them by name), which builds its model once per worker with
+``worker_cached``.
+
 Both engines are in the ``[distributed]`` extra and tested. Of the two, Ray is the one we
 recommend: on the 2,000-photo simulated survey with two local workers it extracted in 110-135 s
 and matched in 42-44 s, Dask in 147-155 s and 51-54 s, with about 15 % less CPU than Dask
@@ -229,6 +234,28 @@ def ordered(executor: Executor, fn: Callable, shards: Iterable[Any], *args: Any,
 def shards(items: list, size: int) -> Iterator[list]:
     for i in range(0, len(items), size):
         yield items[i:i + size]
+
+
+# What a worker process keeps between the shards it runs (one model at a time): the stage
+# modules hand the engines their own shard functions, which build their model through this.
+_worker_cache: dict[str, Any] = {}
+
+
+def worker_cached(key: str, build: Callable[[], Any]) -> Any:
+    """``build()`` once per worker process and ``key`` (a new key drops the old object)."""
+    if key not in _worker_cache:
+        _worker_cache.clear()
+        _worker_cache[key] = build()
+    return _worker_cache[key]
+
+
+def one_torch_thread(on_cpu: bool) -> None:
+    """As the in-process ``ThreadExecutor``: one PyTorch thread per task on the CPU, so a
+    worker computes the bits a local run does (and workers do not oversubscribe the cores)."""
+    if on_cpu:
+        import torch
+
+        torch.set_num_threads(1)
 
 
 def add_arguments(parser: argparse.ArgumentParser, workers: bool = True) -> None:

@@ -11,6 +11,7 @@ in the images' order, whatever the number of workers.
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 from pathlib import Path
@@ -21,7 +22,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..errors import UserError
-from ..executor import local_executor, ordered
+from ..executor import local_executor, one_torch_thread, ordered, shards, worker_cached
 from . import confs as named_confs
 from . import h5io
 from .confs import identity
@@ -32,6 +33,7 @@ from .images import ImageReadError, check_image_dir, list_images, read_image_red
 logger = logging.getLogger(__name__)
 
 MIN_SIDE = 8  # one network cell; smaller images give no usable features
+EXTRACT_SHARD = 4  # images per cluster task: a killed worker loses little
 
 
 def resize_image(image: np.ndarray, resize_max: int | None) -> np.ndarray:
@@ -120,10 +122,8 @@ def main(conf: str | dict, image_dir: Path, export_path: Path, image_list: list[
         skipped = 0
         with logging_redirect_tqdm():
             if executor is not None and executor.name != "local":
-                from ..executor.tasks import extract_results
-
-                results = extract_results(executor, cfg["model"], image_dir, todo, resize_max,
-                                          device)
+                results = ordered(executor, extract_shard, shards(todo, EXTRACT_SHARD),
+                                  cfg["model"], str(image_dir), resize_max, device)
                 for name, item in tqdm(results, total=len(todo), unit="img",
                                        desc=f"extract {cfg['output']} ({executor.name})"):
                     if not _write_one(f, name, item):
@@ -160,6 +160,17 @@ class _Lazy:
 def _compute_shard(names: list[str], extractor, image_dir: Path, resize_max: int | None
                    ) -> list[tuple[str, tuple | str]]:
     return [(n, compute_one(extractor, image_dir, n, resize_max)) for n in names]
+
+
+def extract_shard(names: list[str], model_conf: dict, image_dir: str, resize_max: int | None,
+                  device: str) -> list[tuple[str, tuple | str]]:
+    """What a cluster worker runs (Dask and Ray pickle it by name): [(name, (features, size,
+    uncertainty) or why it is skipped)] for ``names``, with the worker's own extractor
+    (built once per process)."""
+    one_torch_thread(resolve_device(device).type == "cpu")
+    key = "extract" + json.dumps(model_conf, sort_keys=True, default=str) + device
+    extractor = worker_cached(key, lambda: _Lazy(model_conf, device))
+    return _compute_shard(names, extractor, Path(image_dir), resize_max)
 
 
 def _write_one(f, name: str, item: tuple | str) -> bool:

@@ -19,6 +19,7 @@ Python API, as hloc's ``match_features.main``::
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import warnings
@@ -33,7 +34,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from .. import heap
 from ..errors import UserError
-from ..executor import local_executor, ordered
+from ..executor import local_executor, one_torch_thread, ordered, shards, worker_cached
 from ..features import h5io
 from ..features.extractors import resolve_device
 from . import confs
@@ -44,6 +45,7 @@ from .pairs import read_pairs
 logger = logging.getLogger(__name__)
 
 CACHE_IMAGES = 64  # prepared feature sets kept in memory; pairs lists revisit images in runs
+MATCH_SHARD = 64   # pairs per cluster task (consecutive pairs share their first image)
 
 
 def main(conf: str | Mapping[str, Any] | None, pairs: str | Path, features: str | Path,
@@ -83,10 +85,10 @@ def main(conf: str | Mapping[str, Any] | None, pairs: str | Path, features: str 
             logger.info(f"all {total} pairs already in {match_path}")
             return match_path
         if executor is not None and executor.name != "local":
-            from ..executor.tasks import match_results
-
+            results = ordered(executor, match_shard, shards(todo, MATCH_SHARD), conf,
+                              str(feature_path), device)
             with logging_redirect_tqdm():
-                for a, b, m0, s0, attrs in tqdm(match_results(executor, conf, feature_path, todo, device),
+                for a, b, m0, s0, attrs in tqdm(results,
                                                 total=len(todo), unit="pair",
                                                 desc=f"match {matcher.name} ({executor.name})"):
                     h5io.write_matches(mf, a, b, m0, s0, attrs)
@@ -99,6 +101,18 @@ def main(conf: str | Mapping[str, Any] | None, pairs: str | Path, features: str 
                 h5io.write_matches(mf, a, b, m0, s0, attrs)
                 bar.update(1)
     return match_path
+
+
+def match_shard(pairs: list[tuple[str, str]], conf: dict, feature_path: str, device: str
+                ) -> list[tuple[str, str, np.ndarray, np.ndarray, dict]]:
+    """What a cluster worker runs (Dask and Ray pickle it by name): [(a, b, matches0,
+    scores0, attrs)] for ``pairs``, as ``main`` computes them, with the worker's own matcher."""
+    one_torch_thread(resolve_device(device).type == "cpu")
+    key = "match" + json.dumps(conf, sort_keys=True, default=str) + device
+    _, matcher = worker_cached(key, lambda: confs.resolve(conf))
+    with h5io.open_input(feature_path) as ff:
+        cache = _FeatureCache(ff, matcher, resolve_device(device))
+        return _match_shard(((a, b, cache.get(a), cache.get(b)) for a, b in pairs), matcher)
 
 
 def _match_shard(jobs: Iterable[tuple[str, str, Features, Features]], matcher: BaseMatcher
