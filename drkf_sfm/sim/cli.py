@@ -51,9 +51,19 @@ def register(subparsers) -> None:
                    help="horizontal field of view, degrees (default %(default)s)")
     p.add_argument("--relief", type=float, default=None,
                    help="terrain relief, m (default 6%% of the altitude)")
-    p.add_argument("--texture", default=None, metavar="IMAGE|FOLDER|procedural",
-                   help="photos to texture the ground with, or 'procedural' (default: the "
-                        "shared seneca and lewis surveys, else procedural)")
+    p.add_argument("--texture", default=None, metavar="IMAGE|FOLDER|procedural|rows",
+                   help="photos to texture the ground with, 'procedural', or 'rows' (repetitive "
+                        "crop rows) (default: the shared seneca and lewis surveys, else procedural)")
+    p.add_argument("--rolling-shutter", type=float, default=d.rolling_shutter, metavar="SECONDS",
+                   help="sensor readout time, top row first (default 0: global shutter)")
+    p.add_argument("--speed", type=float, default=d.speed,
+                   help="flying speed along the strips, m/s (default %(default)s)")
+    p.add_argument("--k1", type=float, default=None,
+                   help="with --camera opencv: radial distortion k1 (a wide lens: -0.25)")
+    p.add_argument("--gps-altitude-drift", type=float, default=d.gps_altitude_drift, metavar="M",
+                   help="EXIF altitude error growing linearly to M over the flight (default 0)")
+    p.add_argument("--wrong-gps", type=int, default=d.wrong_gps, metavar="N",
+                   help="N photos whose EXIF GPS is 80-150 m off (default 0)")
     p.add_argument("--gps-noise", type=float, nargs=2, default=list(d.gps_noise),
                    metavar=("H", "V"), help="EXIF GPS error std, m (default %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed (default 0)")
@@ -69,7 +79,9 @@ def run(args: argparse.Namespace) -> int:
                    yaw_jitter=args.yaw_jitter, tilt_jitter=args.tilt_jitter,
                    oblique=args.oblique, camera=args.camera, hfov=args.hfov,
                    relief=args.relief, texture=args.texture, gps_noise=tuple(args.gps_noise),
-                   seed=args.seed)
+                   seed=args.seed, rolling_shutter=args.rolling_shutter, speed=args.speed,
+                   k1=args.k1, gps_altitude_drift=args.gps_altitude_drift,
+                   wrong_gps=args.wrong_gps)
     if args.output.exists() and not args.output.is_dir():
         raise UserError(f"the output {args.output} exists and is not a folder")
     truth = simulate(conf, args.output)

@@ -28,7 +28,10 @@ class Camera:
     params: tuple       # COLMAP parameter order
 
     @classmethod
-    def make(cls, kind: str, width: int, height: int, hfov_deg: float) -> "Camera":
+    def make(cls, kind: str, width: int, height: int, hfov_deg: float,
+             k1: float | None = None) -> "Camera":
+        """``k1``: the OPENCV lens's radial term instead of the mild default (a wide lens:
+        about -0.2 to -0.3)."""
         if kind not in CAMERA_MODELS:
             raise UserError(f"camera must be one of {', '.join(CAMERA_MODELS)}, not {kind!r}")
         if not 10 <= hfov_deg <= 120:
@@ -36,7 +39,7 @@ class Camera:
         f = 0.5 * width / np.tan(np.radians(hfov_deg) / 2)
         params = (f, f, width / 2, height / 2)
         if kind == "opencv":
-            params += OPENCV_DISTORTION
+            params += OPENCV_DISTORTION if k1 is None else (k1, -0.2 * k1 * k1, 0.0, 0.0)
         return cls(CAMERA_MODELS[kind], int(width), int(height), tuple(float(p) for p in params))
 
     @property

@@ -142,6 +142,29 @@ def procedural_tiles(rng: np.random.Generator, count: int) -> list[np.ndarray]:
     return tiles
 
 
+def crop_row_tiles(rng: np.random.Generator, count: int, period_px: int = 16) -> list[np.ndarray]:
+    """Tiles of crop rows (BGR uint8): parallel rows of one period and direction in every
+    tile, so the field repeats itself, with weak noise and a few gaps; the texture that makes
+    real farmland surveys match the wrong row."""
+    tiles = []
+    y = np.arange(TILE, dtype=np.float32)[:, None]
+    for _ in range(count):
+        soil = rng.integers(80, 130, 3) + np.array([-20, 0, 20])     # BGR: brown
+        crop = rng.integers(20, 50, 3) + np.array([0, 80, 10])      # green rows
+        phase = rng.uniform(0, 2 * np.pi)
+        rows = 0.5 + 0.5 * np.sin(2 * np.pi * y / period_px + phase)        # across the rows
+        rows = np.repeat(rows, TILE, axis=1)[..., None]
+        img = soil + (crop - soil) * rows
+        noise = rng.normal(0, 5, (TILE // 8, TILE // 8, 1))
+        noise = cv2.resize(noise, (TILE, TILE), interpolation=cv2.INTER_CUBIC)[..., None]
+        img = img + noise + rng.normal(0, 4, img.shape)
+        for _ in range(int(rng.integers(0, 3))):  # a few bare patches
+            cx, cy = (int(v) for v in rng.integers(0, TILE, 2))
+            cv2.circle(img, (cx, cy), int(rng.integers(4, 14)), [float(v) for v in soil], -1)
+        tiles.append(cv2.GaussianBlur(np.clip(img, 0, 255).astype(np.uint8), (3, 3), 0.8))
+    return tiles
+
+
 def photo_tiles(paths: Sequence[Path], rng: np.random.Generator, count: int) -> list[np.ndarray]:
     """``count`` random TILE x TILE crops (BGR) from photos read at 1/4 or 1/8 size."""
     paths = sorted(Path(p) for p in paths)

@@ -25,7 +25,7 @@ from ..errors import UserError
 from ..sfm import georef
 from . import exif_writer
 from .flight import Camera, Plan, lawnmower
-from .ground import GroundTexture, Terrain, photo_tiles, procedural_tiles
+from .ground import GroundTexture, Terrain, crop_row_tiles, photo_tiles, procedural_tiles
 from .truth import TRUTH_FILE, Truth
 
 logger = logging.getLogger(__name__)
@@ -70,6 +70,12 @@ class SimConf:
     relief: float | None = None     # terrain relief (m); default 6 % of the altitude
     texture: str | None = None      # image, folder or "procedural"; default: shared surveys
     gps_noise: tuple[float, float] = (1.0, 2.0)  # EXIF GPS error std (m): horizontal, vertical
+    # What breaks real surveys (docs/robustness.md, "Hard surveys"):
+    rolling_shutter: float = 0.0    # sensor readout time (s), top row first; 0: global shutter
+    speed: float = 10.0             # flying speed along the strip (m/s), for the readout skew
+    k1: float | None = None         # radial distortion of an OPENCV lens (default: mild)
+    gps_altitude_drift: float = 0.0  # EXIF altitude error growing linearly over the flight (m)
+    wrong_gps: int = 0              # photos whose EXIF GPS is 80-150 m off (a glitch)
     origin: tuple[float, float, float] = (42.6800, -76.9300, 250.0)  # lat, lon, alt of ENU 0
     seed: int = 0
     jpeg_quality: int = 92
@@ -81,6 +87,19 @@ class SimConf:
             raise UserError(f"photo size must be at least 32x32, not {self.width}x{self.height}")
         if not 1 <= self.jpeg_quality <= 100:
             raise UserError(f"JPEG quality must be 1-100, not {self.jpeg_quality}")
+        if not 0 <= self.rolling_shutter <= 0.2:
+            raise UserError(f"rolling-shutter readout must be 0-0.2 s, not {self.rolling_shutter}")
+        if not 0 <= self.wrong_gps <= self.photos:
+            raise UserError(f"--wrong-gps must be 0 to the number of photos, not {self.wrong_gps}")
+        if self.k1 is not None and (self.camera != "opencv" or not -0.5 <= self.k1 <= 0.5):
+            raise UserError("--k1 needs --camera opencv and a value in [-0.5, 0.5]")
+        if self.k1 is not None and self.k1 < 0:
+            # barrel distortion folds back beyond r^2 = -1 / (3 k1): the corners must stay inside
+            corner = np.hypot(1.0, self.height / self.width) * np.tan(np.radians(self.hfov) / 2)
+            r = np.sqrt(-1 / (3 * self.k1))  # where r (1 + k1 r^2) peaks (k2 is small)
+            if corner > r * (1 + self.k1 * r * r - 0.2 * self.k1 ** 2 * r ** 4):
+                raise UserError(f"k1 {self.k1} folds the lens back before the corners at "
+                                f"{self.hfov:g} deg: use a weaker k1 (e.g. -0.08 at 84 deg)")
 
 
 def find_shared_surveys() -> list[Path]:
@@ -97,7 +116,7 @@ def find_shared_surveys() -> list[Path]:
 def texture_sources(texture: str | None) -> list[Path]:
     """The photos to cut texture tiles from ([] = procedural texture: ``"procedural"``, or
     no shared surveys on this machine)."""
-    if texture == "procedural":
+    if texture in ("procedural", "rows"):
         return []
     if texture is None:
         folders = find_shared_surveys()
@@ -127,15 +146,18 @@ class Scene:
         conf.check()
         self.conf = conf
         rng = np.random.default_rng(conf.seed)
-        self.camera = Camera.make(conf.camera, conf.width, conf.height, conf.hfov)
+        self.camera = Camera.make(conf.camera, conf.width, conf.height, conf.hfov, conf.k1)
         gsd = conf.altitude / self.camera.focal
         relief = 0.06 * conf.altitude if conf.relief is None else conf.relief
         self.terrain = Terrain.random(rng, relief, scale_m=1.5 * conf.altitude)
         sources = texture_sources(conf.texture)
         tex_rng = np.random.default_rng([conf.seed, 1])
-        tiles = photo_tiles(sources, tex_rng, TILES) if sources else procedural_tiles(tex_rng, 64)
+        if conf.texture == "rows":
+            tiles = crop_row_tiles(tex_rng, 64)
+        else:
+            tiles = photo_tiles(sources, tex_rng, TILES) if sources else procedural_tiles(tex_rng, 64)
         self.texture_source = [str(p) for p in sources[:3]] + (["..."] if len(sources) > 3 else []) \
-            if sources else ["procedural"]
+            if sources else [conf.texture if conf.texture == "rows" else "procedural"]
         # a texel slightly finer than a photo pixel: no visible magnification blur
         self.texture = GroundTexture(tiles, cell_m=0.8 * 256 * gsd, seed=conf.seed)
         self.plan: Plan = lawnmower(
@@ -176,12 +198,39 @@ class Scene:
         # interpolate offsets from the camera: small numbers, which float32 holds finely
         x = up(p[:, 0] - c[0]).astype(np.float64) + c[0]
         y = up(p[:, 1] - c[1]).astype(np.float64) + c[1]
+        if self.conf.rolling_shutter > 0:
+            # row r is exposed at t_r (0 at the middle row, the pose in truth.json), when the
+            # camera has moved v t_r along its strip: the ground it sees moves with it (exact
+            # for flat ground; the relief's parallax change is second order)
+            h = x.shape[0]
+            t_r = ((np.arange(h) + 0.5) / h - 0.5) * self.conf.rolling_shutter
+            v = self.velocities[i]
+            x += (v[0] * t_r)[:, None]
+            y += (v[1] * t_r)[:, None]
         shade = up(self.terrain.shading(p[:, 0], p[:, 1]))
         if sky.any():
             lost = up(sky.astype(np.float32)) > 0
             x[lost] = np.nan
             y[lost] = np.nan
         return x, y, shade
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """(N, 2) horizontal velocity (m/s) of each photo: ``speed`` along its strip, in the
+        direction the strip is flown (from the photo to the next of its strip)."""
+        if getattr(self, "_vel", None) is None:
+            c, strip = self.plan.centres[:, :2], self.plan.strip
+            vel = np.zeros_like(c)
+            for i in range(len(c)):
+                same = np.flatnonzero(strip == strip[i])
+                k = int(np.searchsorted(same, i))
+                a, b = (same[k], same[k + 1]) if k + 1 < len(same) else (same[k - 1], same[k]) \
+                    if len(same) > 1 else (i, i)
+                d = c[b] - c[a]
+                n = np.linalg.norm(d)
+                vel[i] = self.conf.speed * d / n if n > 0 else 0.0
+            self._vel = vel
+        return self._vel
 
     def render(self, i: int) -> np.ndarray:
         """Photo ``i`` as BGR uint8 (H, W, 3), before JPEG compression."""
@@ -201,7 +250,19 @@ class Scene:
         rng = np.random.default_rng([self.conf.seed, 4])
         sh, sv = self.conf.gps_noise
         noisy = self.plan.centres + rng.standard_normal(self.plan.centres.shape) * [sh, sh, sv]
+        n = len(noisy)
+        noisy[:, 2] += self.conf.gps_altitude_drift * np.arange(n) / max(1, n - 1)
+        for i in self.wrong_gps_photos():
+            angle = rng.uniform(0, 2 * np.pi)
+            noisy[i, :2] += rng.uniform(80, 150) * np.array([np.cos(angle), np.sin(angle)])
         return georef.enu_to_lla(noisy, self.conf.origin)
+
+    def wrong_gps_photos(self) -> list[int]:
+        """The photos given a GPS glitch: spread over the flight, never the first or last."""
+        k = self.conf.wrong_gps
+        if k == 0:
+            return []
+        return sorted({int(v) for v in np.linspace(1, self.conf.photos - 2, k + 2)[1:-1].round()})
 
     def names(self) -> list[str]:
         digits = max(5, len(str(self.conf.photos - 1)))
@@ -209,6 +270,7 @@ class Scene:
 
     def truth_json(self) -> dict:
         plan, names = self.plan, self.names()
+        wrong = set(self.wrong_gps_photos())
         lla_true = georef.enu_to_lla(plan.centres, self.conf.origin)
         gps = self.gps()
         t = -np.einsum("nij,nj->ni", plan.R, plan.centres)
@@ -220,7 +282,8 @@ class Scene:
                 "images": [{"name": n, "R": plan.R[i].tolist(), "t": t[i].tolist(),
                             "centre_enu": plan.centres[i].tolist(),
                             "centre_wgs84": lla_true[i].tolist(), "gps": gps[i].tolist(),
-                            "strip": int(plan.strip[i])} for i, n in enumerate(names)]}
+                            "strip": int(plan.strip[i]), "wrong_gps": i in wrong}
+                           for i, n in enumerate(names)]}
 
     def jpeg(self, i: int, gps: np.ndarray) -> bytes:
         ok, buf = cv2.imencode(".jpg", self.render(i), [cv2.IMWRITE_JPEG_QUALITY,

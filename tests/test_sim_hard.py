@@ -1,0 +1,69 @@
+"""What breaks real surveys, simulated with ground truth: rolling shutter, a wide distorted
+lens, crop rows, GPS altitude drift and GPS glitches."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from drkf_sfm.errors import UserError
+from drkf_sfm.sfm import georef
+from drkf_sfm.sim import Scene, SimConf, simulate
+from drkf_sfm.sim.ground import TILE, crop_row_tiles
+
+SMALL = dict(width=192, height=144, texture="procedural")
+
+
+def test_rolling_shutter_moves_each_row_with_the_camera():
+    """Row r sees the ground the camera saw at t_r: shifted by v t_r along the strip, the
+    middle row unmoved (the pose in truth.json is the mid-readout one)."""
+    still = Scene(SimConf(photos=6, seed=2, **SMALL))
+    moving = Scene(SimConf(photos=6, seed=2, rolling_shutter=0.05, speed=12.0, **SMALL))
+    i = 1
+    x0, y0, _ = still.ground_points(i)
+    x1, y1, _ = moving.ground_points(i)
+    v = moving.velocities[i]
+    assert np.linalg.norm(v) == pytest.approx(12.0)
+    h = x0.shape[0]
+    for r in (0, h // 2, h - 1):
+        t = ((r + 0.5) / h - 0.5) * 0.05
+        np.testing.assert_allclose(x1[r] - x0[r], v[0] * t, atol=1e-6)
+        np.testing.assert_allclose(y1[r] - y0[r], v[1] * t, atol=1e-6)
+    # strips alternate direction: the next strip flies the other way
+    other = np.flatnonzero(moving.plan.strip != moving.plan.strip[i])[0]
+    assert np.dot(moving.velocities[other], v) < 0
+
+
+def test_gps_glitches_and_altitude_drift_are_in_the_exif_and_the_truth(tmp_path):
+    conf = SimConf(photos=10, seed=1, wrong_gps=2, gps_altitude_drift=15.0, gps_noise=(0.0, 0.0), **SMALL)
+    simulate(conf, tmp_path, progress=False)
+    truth = json.loads((tmp_path / "truth.json").read_text())
+    wrong = [im["name"] for im in truth["images"] if im["wrong_gps"]]
+    assert len(wrong) == 2 and truth["images"][0]["wrong_gps"] is False
+    origin = truth["origin"]
+    for k, im in enumerate(truth["images"]):
+        gps = georef.to_enu({"x": tuple(im["gps"])}, tuple(origin))["x"]
+        off = np.asarray(im["centre_enu"]) - gps
+        if im["wrong_gps"]:
+            assert 80 - 1e-6 <= np.hypot(off[0], off[1]) <= 150 + 1e-6
+        else:
+            assert np.hypot(off[0], off[1]) < 1e-3
+        assert -off[2] == pytest.approx(15.0 * k / 9, abs=1e-3)
+
+
+def test_crop_rows_repeat_at_their_period():
+    tiles = crop_row_tiles(np.random.default_rng(0), 4, period_px=16)
+    profile = tiles[0][:, TILE // 2].mean(1)
+    profile -= profile.mean()
+    corr = [np.dot(profile[:-lag], profile[lag:]) / (len(profile) - lag) for lag in range(4, 40)]
+    assert 4 + int(np.argmax(corr)) in (15, 16, 17)
+
+
+def test_a_lens_that_folds_back_is_refused():
+    with pytest.raises(UserError, match="folds"):
+        SimConf(photos=4, camera="opencv", k1=-0.25, hfov=90).check()
+    SimConf(photos=4, camera="opencv", k1=-0.08, hfov=84).check()
+    with pytest.raises(UserError):
+        SimConf(photos=4, k1=-0.1).check()  # k1 needs the OPENCV lens
