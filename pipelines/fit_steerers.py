@@ -36,6 +36,7 @@ def main() -> None:
     p.add_argument("--points", type=int, default=1024)
     p.add_argument("--size", type=int, default=1024)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--order", type=int, choices=(4, 8), default=4)
     p.add_argument("--no-ship", action="store_true")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -47,13 +48,14 @@ def main() -> None:
         if not available_extractors().get(name):
             print(f"skipping {name}: not available here")
             continue
-        cache = args.output / f"{name}-views-{args.size}-{args.points}.npz"
+        cache = args.output / f"{name}-views-{args.size}-{args.points}" \
+            f"{'' if args.order == 4 else f'-c{args.order}'}.npz"
         if cache.is_file():
             with np.load(cache) as z:
                 views = [z[k] for k in sorted(z.files, key=int)]
         else:
             ex = get_extractor(name, max_keypoints=args.points, device="cpu")
-            views = collect(ex, photos, size=args.size, max_points=args.points)
+            views = collect(ex, photos, size=args.size, max_points=args.points, order=args.order)
             np.savez(cache, **{str(i): v for i, v in enumerate(views)})
         results = {}
         for method in METHODS:
@@ -63,7 +65,8 @@ def main() -> None:
                 print(name, method, shape, "held-out cosine unsteered", report["cosine_unsteered"],
                       "steered", report["cosine_steered"], flush=True)
         best = max(results, key=lambda k: np.mean(results[k][1]["cosine_steered"]))
-        fits[name] = {k: r for k, (_, r) in results.items()} | {"chosen": best}
+        fits[name if args.order == 4 else f"{name}-c{args.order}"] = \
+            {k: r for k, (_, r) in results.items()} | {"chosen": best}
         write_json(fits_path, fits)
         if not args.no_ship:
             steerer = results[best][0]

@@ -13,7 +13,7 @@ from drkf_sfm.features.images import read_image
 from drkf_sfm.matching import confs, match
 from drkf_sfm.matching.matchers.steered import SteeredMutualNN
 from drkf_sfm.steerers import Steerer, load, shipped
-from drkf_sfm.steerers.fit import cosines, describe_turns, fit, fit_matrices
+from drkf_sfm.steerers.fit import cosines, describe_turns, fit, fit_matrices, turned
 
 torch.set_num_threads(1)
 from conftest import CALITERRA  # noqa: E402
@@ -136,3 +136,36 @@ def test_matching_stage_records_the_power_per_pair(tmp_path):
     recorded = h5io.read_conf(out)
     assert recorded["steerer"] == "aliked-n16rot" and recorded["version"]
     assert confs.make_conf("mutual-nn-steered-subset")["output"].endswith("-subset1024")
+
+
+def test_a_quarter_turn_on_the_canvas_is_the_exact_rot90():
+    """The odd steps of a C8 steerer use the benchmark's canvas rotation; at 90 degrees it must
+    agree with np.rot90 and rot90_points, the exact quarter turns."""
+    from drkf_sfm.features.rotation import rotate_image
+
+    rng = np.random.default_rng(0)
+    gray = rng.integers(0, 255, (30, 44), dtype=np.uint8)
+    kp = rng.uniform(0, 29, (20, 2)).astype(np.float32)
+    exact, pts = turned(gray, kp, 1, 4)
+    canvas, R = rotate_image(gray, 90.0)
+    np.testing.assert_array_equal(canvas, exact)
+    np.testing.assert_allclose(kp @ R[:2, :2].T + R[:2, 2], pts, atol=1e-4)
+    img45, pts45 = turned(gray, kp, 1, 8)
+    assert img45.shape[0] > 30 and img45.shape[1] > 44
+    assert (pts45 >= 0).all() and (pts45[:, 0] < img45.shape[1]).all()
+
+
+def test_an_order_8_steerer_matches_at_every_45_degree_power(tmp_path):
+    rng = np.random.default_rng(5)
+    q, _ = np.linalg.qr(rng.normal(size=(16, 16)))
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    j = np.kron(np.eye(8), np.array([[c, -s], [s, c]]))
+    base = q @ j @ q.T  # S^8 = I
+    mats = np.stack([np.linalg.matrix_power(base, k) for k in range(8)]).astype(np.float32)
+    path = Steerer(mats, "test").save(tmp_path / "c8.npz")
+    d0 = _unit(200, 16, 7)
+    matcher = SteeredMutualNN({"steerer": str(path)})
+    for power in (1, 3, 6):
+        d1 = torch.nn.functional.normalize(d0 @ torch.from_numpy(mats[power].T), dim=1)
+        m0, _, info = matcher.match(matcher.prepare({"descriptors": d0}), matcher.prepare({"descriptors": d1}))
+        assert info == {"steer_power": power} and torch.equal(m0, torch.arange(200))

@@ -25,6 +25,9 @@ def register(subparsers) -> None:
                    help="orthogonal Procrustes (default, norm-preserving) or least squares")
     p.add_argument("--shape", choices=("separate", "powers"), default="separate",
                    help="separate S_90, S_180, S_270 (default) or one S and its powers")
+    p.add_argument("--order", type=int, choices=(4, 8), default=4,
+                   help="steps in a turn: 4 (quarter turns, exact, default) or 8 (45 degrees; the "
+                        "odd steps turned on an expanded canvas)")
     p.add_argument("--max-photos", type=int, default=16, help="photos used, spread over the list (default 16)")
     p.add_argument("--points", type=int, default=1024, help="keypoints per photo (default 1024)")
     p.add_argument("--size", type=int, default=1024, help="long side the photos are shrunk to (default 1024)")
@@ -56,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
 
     photos = _photos(args.images, args.max_photos)
     extractor = get_extractor(args.features, max_keypoints=args.points, device=args.device)
-    views = collect(extractor, photos, size=args.size, max_points=args.points)
+    views = collect(extractor, photos, size=args.size, max_points=args.points, order=args.order)
     steerer, report = fit(views, args.features, args.method, args.shape, args.holdout)
     steerer.card.update({
         "data": sorted({str(p.parent) for p in photos}), "photos": [p.name for p in photos],
@@ -64,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         "command": "drkf-sfm " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["fit-steerer"]
         else f"drkf-sfm fit-steerer --features {args.features} ..."})
     out = steerer.save(args.output)
-    print(f"cosine of the same point across 90/180/270 deg, held-out points ({report['points_held_out']}):")
+    turns = "/".join(str(t) for t in report["turns_deg"])
+    print(f"cosine of the same point across {turns} deg, held-out points ({report['points_held_out']}):")
     print(f"  unsteered {report['cosine_unsteered']}")
     print(f"  steered   {report['cosine_steered']}")
     print(f"wrote {out} and {out.with_suffix('.json')}")

@@ -3,6 +3,8 @@
 Each photo I is turned by ``np.rot90`` (no resampling: the only difference between the four
 copies is the network's own response); the extractor's own top keypoints of I are described at
 their exact positions in all four copies, giving per point ``views[p, k] = desc(rot90^k I, x)``.
+An order-8 steerer (C8, 45-degree steps) adds the odd steps, turned on an expanded canvas
+(bilinear resampling, black corners) as the rotated benchmark does.
 A held-out split of the points (by photo, so no photo is on both sides) measures the fit: the
 cosine of ``S_k desc(I, x)`` with ``desc(rot90^k I, x)`` against the unsteered cosine.
 
@@ -22,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from ..errors import UserError
+from ..features.rotation import rotate_image
 from ..models.keypoints import rot90_points
 from .steerer import Steerer
 
@@ -29,28 +32,41 @@ log = logging.getLogger(__name__)
 
 METHODS = ("procrustes", "lstsq")
 SHAPES = ("separate", "powers")
-ORDER = 4
+ORDERS = (4, 8)
 MATCH_RADIUS = 1.0  # px: a detection-only extractor's point must be re-detected this close
 
 
-def describe_turns(extractor, gray: np.ndarray, max_points: int) -> np.ndarray:
-    """(P, 4, D): the extractor's top ``max_points`` keypoints of ``gray`` described in each
-    quarter turn of it at their exact turned positions. Extractors that cannot describe given
-    points keep only the points they re-detect within ``MATCH_RADIUS`` in every turn."""
-    h, w = gray.shape
+def turned(gray: np.ndarray, kp: np.ndarray, step: int, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """``gray`` turned ``step`` of ``order`` steps counter-clockwise and where ``kp`` land:
+    exact ``np.rot90`` for quarter turns, an expanded canvas otherwise."""
+    angle = 360.0 * step / order
+    if angle % 90 == 0:
+        k = int(angle // 90)
+        h, w = gray.shape
+        return (np.ascontiguousarray(np.rot90(gray, k)),
+                rot90_points(torch.from_numpy(kp), k, w, h).numpy())
+    image, R = rotate_image(gray, angle)
+    pts = np.concatenate([kp, np.ones((len(kp), 1), np.float32)], 1) @ R[:2].T
+    return image, pts.astype(np.float32)
+
+
+def describe_turns(extractor, gray: np.ndarray, max_points: int, order: int = 4) -> np.ndarray:
+    """(P, order, D): the extractor's top ``max_points`` keypoints of ``gray`` described in
+    each turn of it (``turned``) at their turned positions. Extractors that cannot describe
+    given points keep only the points they re-detect within ``MATCH_RADIUS`` in every turn."""
+    if order not in ORDERS:
+        raise UserError(f"a steerer's order is one of {ORDERS} (steps of 90 or 45 degrees), not {order}")
     feats = extractor(gray)
     kp = feats["keypoints"][:max_points]
     if len(kp) == 0:
-        return np.zeros((0, ORDER, extractor.descriptor_dim or 0), np.float32)
-    pts = torch.from_numpy(kp)
+        return np.zeros((0, order, extractor.descriptor_dim or 0), np.float32)
     try:
-        views = [extractor.describe(np.ascontiguousarray(np.rot90(gray, k)),
-                                    rot90_points(pts, k, w, h).numpy()) for k in range(ORDER)]
+        views = [extractor.describe(*turned(gray, kp, k, order)) for k in range(order)]
     except NotImplementedError:
         views, keep = [feats["descriptors"][:max_points]], np.ones(len(kp), bool)
-        for k in range(1, ORDER):
-            other = extractor(np.ascontiguousarray(np.rot90(gray, k)))
-            target = rot90_points(pts, k, w, h).numpy()
+        for k in range(1, order):
+            image, target = turned(gray, kp, k, order)
+            other = extractor(image)
             d = np.linalg.norm(target[:, None] - other["keypoints"][None], axis=2)
             j = d.argmin(1)
             keep &= d[np.arange(len(kp)), j] <= MATCH_RADIUS
@@ -60,7 +76,7 @@ def describe_turns(extractor, gray: np.ndarray, max_points: int) -> np.ndarray:
 
 
 def collect(extractor, images: Iterable[Path], size: int = 1024, max_points: int = 1024,
-            progress: bool = True) -> list[np.ndarray]:
+            progress: bool = True, order: int = 4) -> list[np.ndarray]:
     """``describe_turns`` of every photo (read gray, long side shrunk to ``size``)."""
     from ..features.extract import resize_image
     from ..features.images import read_image, to_uint8
@@ -70,7 +86,7 @@ def collect(extractor, images: Iterable[Path], size: int = 1024, max_points: int
                      disable=not progress):
         image = to_uint8(read_image(path))
         gray = image if image.ndim == 2 else np.ascontiguousarray(image[..., :3].mean(2).astype(np.uint8))
-        out.append(describe_turns(extractor, resize_image(gray, size), max_points))
+        out.append(describe_turns(extractor, resize_image(gray, size), max_points, order))
     return out
 
 
@@ -86,24 +102,24 @@ def fit_matrix(a: np.ndarray, b: np.ndarray, method: str = "procrustes") -> np.n
 
 
 def fit_matrices(views: np.ndarray, method: str = "procrustes", shape: str = "separate") -> np.ndarray:
-    """(4, D, D): identity, then the matrix of each quarter turn, from ``views`` (P, 4, D)."""
-    d = views.shape[2]
+    """(order, D, D): identity, then the matrix of each step, from ``views`` (P, order, D)."""
+    order, d = views.shape[1], views.shape[2]
     if shape == "separate":
-        mats = [fit_matrix(views[:, 0], views[:, k], method) for k in range(1, ORDER)]
+        mats = [fit_matrix(views[:, 0], views[:, k], method) for k in range(1, order)]
     elif shape == "powers":
-        a = np.concatenate([views[:, k] for k in range(ORDER)])
-        b = np.concatenate([views[:, (k + 1) % ORDER] for k in range(ORDER)])
+        a = np.concatenate([views[:, k] for k in range(order)])
+        b = np.concatenate([views[:, (k + 1) % order] for k in range(order)])
         s = fit_matrix(a, b, method).astype(np.float64)
-        mats = [np.linalg.matrix_power(s, k).astype(np.float32) for k in range(1, ORDER)]
+        mats = [np.linalg.matrix_power(s, k).astype(np.float32) for k in range(1, order)]
     else:
         raise UserError(f"unknown steerer shape {shape!r}; choose from {', '.join(SHAPES)}")
     return np.stack([np.eye(d, dtype=np.float32), *mats])
 
 
 def cosines(views: np.ndarray, matrices: np.ndarray | None) -> list[float]:
-    """Mean cosine of (steered) ``desc(I, x)`` with ``desc(rot90^k I, x)`` for k = 1, 2, 3."""
+    """Mean cosine of (steered) ``desc(I, x)`` with its turned view, for every step k >= 1."""
     out = []
-    for k in range(1, ORDER):
+    for k in range(1, views.shape[1]):
         a = views[:, 0] if matrices is None else views[:, 0] @ matrices[k].T
         a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
         out.append(round(float((a * views[:, k]).sum(1).mean()), 4))
@@ -124,11 +140,13 @@ def fit(per_photo: list[np.ndarray], features: str, method: str = "procrustes",
         raise UserError(f"{len(train)} points are too few to fit a {train.shape[2]}-dimensional "
                         "steerer; give more photos")
     mats = fit_matrices(train, method, shape)
-    s4 = np.linalg.matrix_power(mats[1].astype(np.float64), ORDER)
+    order = len(mats)
+    s_n = np.linalg.matrix_power(mats[1].astype(np.float64), order)
     report = {"method": method, "shape": shape, "photos_fit": len(photos) - n_test,
               "photos_held_out": n_test, "points_fit": int(len(train)), "points_held_out": int(len(test)),
-              "turns_deg": [90, 180, 270],
+              "turns_deg": [round(360 * k / order) for k in range(1, order)],
               "cosine_unsteered": cosines(test, None), "cosine_steered": cosines(test, mats),
               "cosine_steered_fit_points": cosines(train, mats),
-              "s90_to_the_4_max_deviation_from_identity": round(float(np.abs(s4 - np.eye(len(s4))).max()), 4)}
+              "first_step_to_the_order_max_deviation_from_identity":
+                  round(float(np.abs(s_n - np.eye(len(s_n))).max()), 4)}
     return Steerer(mats, features, {"fit": report}), report
