@@ -42,6 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("images", type=Path, help="folder of photos (with EXIF GPS)")
     p.add_argument("--output", "-o", type=Path, required=True, help="benchmark output folder")
     p.add_argument("--features", default="drkf", help="our feature conf (default drkf)")
+    p.add_argument("--matcher", default="mutual-nn",
+                   help="our matcher conf (default mutual-nn; e.g. mutual-nn-steered-subset)")
     p.add_argument("--peer-matching", choices=(*PEER_MATCHING, "both", "none"),
                    default="exhaustive", help="pycolmap matching of the peer (default "
                    "%(default)s; 'none' runs no peer)")
@@ -66,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     for noisy in ("matplotlib", "PIL", "h5py"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     options = BenchOptions(
-        features=args.features, peer_matching=args.peer_matching,
+        features=args.features, matcher=args.matcher, peer_matching=args.peer_matching,
         no_priors_too=args.no_priors_too, skip_ours=args.skip_ours,
         num_neighbors=args.num_neighbors, max_keypoints=args.max_keypoints,
         resize_max=args.resize_max, device=args.device,

@@ -402,3 +402,16 @@ def test_merge_runs_for_one_figure():
         merge_runs([a, run({}, n=4)], ["a", "b"])
     with pytest.raises(UserError, match="no results for w"):
         merge_runs([a], methods=["w"])
+
+
+def test_rotation_of_a_pair_is_counter_clockwise_as_displayed():
+    """The rotated split's angle (cv2 / np.rot90 sense) is what rotation_deg reads back."""
+    from drkf_sfm.bench.metrics import rotation_deg
+
+    for angle in (0.0, 30.0, 90.0, 200.0, 345.0):
+        R, (w, h) = hg.rotation_on_canvas(200, 120, angle)
+        assert rotation_deg(R, (99.5, 59.5)) == pytest.approx(angle % 360, abs=1e-6)
+    src = np.zeros((120, 200), np.uint8)
+    src[10, 190] = 255  # near the top-right corner; np.rot90 (k=1) takes it to the top-left
+    rot, R = hg.rotate_image(src, 90.0)
+    assert np.array_equal(rot, np.rot90(src))

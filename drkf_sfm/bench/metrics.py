@@ -71,13 +71,14 @@ class PairResult:
 
 
 def rotation_deg(H: np.ndarray, centre: tuple[float, float]) -> float:
-    """In-plane rotation (degrees, [0, 360), counter-clockwise on screen is negative in image
-    coordinates) of homography ``H`` at reference pixel ``centre``, from its local Jacobian."""
+    """In-plane rotation of homography ``H`` at reference pixel ``centre``, from its local
+    Jacobian: degrees in [0, 360), counter-clockwise as displayed (the sense of ``np.rot90``,
+    of the rotated split's angles and of steerer powers; y points down, hence the sign)."""
     c = np.array([centre], np.float64)
     e = 1.0
     p0, px, py = (project(H, c + d)[0] for d in ((0, 0), (e, 0), (0, e)))
     j = np.stack([(px - p0) / e, (py - p0) / e], 1)  # columns: images of the x and y axes
-    return float(np.degrees(np.arctan2(j[1, 0] - j[0, 1], j[0, 0] + j[1, 1])) % 360.0)
+    return float(-np.degrees(np.arctan2(j[1, 0] - j[0, 1], j[0, 0] + j[1, 1])) % 360.0)
 
 
 @dataclass

@@ -35,6 +35,7 @@ class BenchOptions:
     """Settings of ``run`` (the options of ``pipelines/bench_sfm.py``)."""
 
     features: str = "drkf"
+    matcher: str = "mutual-nn"  # our matcher conf (e.g. mutual-nn-steered-subset)
     peer_matching: str = "exhaustive"  # exhaustive, spatial, both or none
     no_priors_too: bool = False
     skip_ours: bool = False
@@ -131,8 +132,9 @@ def run(images: str | Path, output: str | Path, options: BenchOptions | None = N
             name = "ours" if pri else "ours-no-priors"
             rec = run_ours(images, out / name, o.features, pri, o.num_neighbors,
                            o.max_keypoints, o.resize_max, o.device, o.overwrite,
-                           share_from=None if pri else out / "ours")
-            runs.append((name, f"ours ({o.features}, GPS pairs, "
+                           share_from=None if pri else out / "ours", matcher=o.matcher)
+            matcher = "" if o.matcher == "mutual-nn" else f", {o.matcher}"
+            runs.append((name, f"ours ({o.features}{matcher}, GPS pairs, "
                                f"{'GPS priors' if pri else 'no priors'})", rec))
     matchers = {"both": PEER_MATCHING, "none": ()}.get(o.peer_matching, (o.peer_matching,))
     if matchers:

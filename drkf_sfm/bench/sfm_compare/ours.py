@@ -21,7 +21,8 @@ SHARED_STAGES = ("extract", "pairs", "match")
 
 def run_ours(image_dir: Path, folder: Path, features: str, use_priors: bool,
              num_neighbors: int, max_keypoints: int, resize_max: int, device: str,
-             overwrite: bool, share_from: Path | None = None) -> dict[str, Any]:
+             overwrite: bool, share_from: Path | None = None,
+             matcher: str = "mutual-nn") -> dict[str, Any]:
     """Our pipeline into ``folder``; returns its bench record (resumed if finished).
 
     ``share_from``: a finished run of ours on the same photos and features whose features,
@@ -35,7 +36,8 @@ def run_ours(image_dir: Path, folder: Path, features: str, use_priors: bool,
                 "use_priors": use_priors,
                 "pairs": "gps", "num_neighbors": num_neighbors,
                 "max_keypoints": max_keypoints, "resize_max": resize_max,
-                "camera_model": DEFAULT_CAMERA_MODEL}
+                "camera_model": DEFAULT_CAMERA_MODEL,
+                **({"matcher": matcher} if matcher != "mutual-nn" else {})}
     done = None if overwrite else finished(folder, settings)
     if done:
         log(f"{folder.name}: finished earlier, reused ({done['wall_s']:.0f} s then)")
@@ -54,7 +56,7 @@ def run_ours(image_dir: Path, folder: Path, features: str, use_priors: bool,
         reconstruct.run(image_dir, folder, features=features, pairs="gps",
                          num_neighbors=num_neighbors, max_keypoints=max_keypoints,
                          resize_max=resize_max, device=device, use_priors=use_priors,
-                         overwrite=overwrite)
+                         overwrite=overwrite, matcher=matcher)
     except Exception as e:  # noqa: BLE001 - a benchmark records a failure and goes on
         error = f"{type(e).__name__}: {e}"
         log(f"{folder.name}: FAILED: {error}")
