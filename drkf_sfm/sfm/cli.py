@@ -54,6 +54,10 @@ the verdict and its checks: report.json "verdict", docs/robustness.md"""
 def _add_keep_going(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-going", action="store_true",
                    help="exit 0 even when the verdict is 'failed' (the report still says so)")
+    p.add_argument("--recover", choices=("auto", "always", "never"), default="auto",
+                   help="when the verdict is not good, map again another way (focal held or "
+                        "freed, stronger GPS priors, photos that contradict their GPS left out) "
+                        "and keep the best attempt (default auto; always: try every rung)")
     p.add_argument("--map-time-limit", type=float, default=None, metavar="SECONDS",
                    help="stop mapping (every pass included) after this long and keep the model "
                         "built so far (default: 20 s + 4 s a photo; 0: no limit)")
@@ -166,7 +170,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
         gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical,
         mapper=args.mapper, mapper_options=_parse_options(args.mapper_option),
         hold_focal=args.hold_focal, executor=args.executor, cluster=args.cluster,
-        map_time_limit=args.map_time_limit)
+        map_time_limit=args.map_time_limit, recover=args.recover)
     rec = reconstruct.main(conf, args.images, args.output)
     if rec is None:
         print("drkf-sfm reconstruct: no model could be built; see report.json")
@@ -230,7 +234,8 @@ def _map(args: argparse.Namespace) -> int:
                                            camera_model=None if args.camera_model == "keep"
                                            else args.camera_model,
                                            hold_focal=args.hold_focal,
-                                           time_limit_s=args.map_time_limit)
+                                           time_limit_s=args.map_time_limit,
+                                           recover=args.recover)
     if rec is None:
         print("drkf-sfm map: no model could be built")
         return 1

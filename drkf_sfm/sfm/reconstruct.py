@@ -20,26 +20,22 @@ import logging
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
 
 import numpy as np
 import pycolmap
 
-from .. import export
 from ..errors import UserError
 from ..features import h5io
 from ..features.images import image_names
 from . import camera_model as camera_models
-from . import verdict
-from . import database, georef, mapping, report
+from . import database, georef, mapping
+from .map_stage import GEOREF_MAX_ERROR, RECOVER, map_and_register  # noqa: F401 (the stage's API)
 from .output_folder import output_lock, prepare_output
 from .stages import Stages, digest, file_digest
 from .survey import Survey
 
 logger = logging.getLogger(__name__)
 
-# RANSAC inlier threshold (m) for the Sim3 to GPS: ~3x the horizontal GPS error.
-GEOREF_MAX_ERROR = 15.0
 
 # Settings that change what is in features.h5: a different value cannot resume that file. The
 # fingerprint covers new weights (an upgraded package) and library versions, which the conf
@@ -71,6 +67,7 @@ class ReconstructConf:
     hold_focal: bool = False
     # seconds for the map stage, every pass included; None: mapping.default_time_limit, 0: none
     map_time_limit: float | None = None
+    recover: str = "auto"  # auto | always | never: the recovery rungs (map_stage.RUNGS)
     executor: str = "local"  # local | dask | ray: where extraction and matching compute
     cluster: str | None = None  # the Dask scheduler / Ray head; None: a local cluster
     device: str = "auto"
@@ -89,6 +86,8 @@ class ReconstructConf:
         if self.camera_model not in (camera_models.AUTO, *database.CAMERA_MODELS):
             raise UserError(f"camera model must be auto or one of {', '.join(database.CAMERA_MODELS)}")
         camera_models.check_hold_focal(self.hold_focal, self.camera_model)
+        if self.recover not in RECOVER:
+            raise UserError(f"--recover must be one of {', '.join(RECOVER)}, not {self.recover!r}")
         mapping.check_mapper(self.mapper)
         from ..executor import ENGINES
 
@@ -97,100 +96,6 @@ class ReconstructConf:
         from ..matching import confs as match_confs
 
         match_confs.resolve(self.matcher)  # an unknown matcher fails now, not after extraction
-
-
-def map_and_register(database_path: str | Path, image_dir: str | Path, output_dir: str | Path,
-                     gps: Mapping[str, georef.LLA | None], use_priors: bool = True,
-                     verbose: bool = False, skip_mapping: bool = False,
-                     max_error: float = GEOREF_MAX_ERROR, vertical: str = "auto",
-                     stages: Stages | None = None,
-                     settings: Mapping[str, Any] | None = None,
-                     mapper_options: Mapping[str, Any] | None = None,
-                     mapper: str = "incremental", camera_model: str | None = None,
-                     hold_focal: bool = False,
-                     gps_sigma_h: float = database.DEFAULT_GPS_STD[0],
-                     time_limit_s: float | None = None) -> pycolmap.Reconstruction | None:
-    """Map (unless ``skip_mapping`` and a model exists), geo-register, write the report.
-
-    ``camera_model="auto"``: the database holds SIMPLE_RADIAL cameras; after mapping the model
-    is refined under OPENCV where that is safe (``camera_model.refine``). ``time_limit_s``
-    bounds the mapping passes together (None: ``mapping.default_time_limit``; 0: no limit)."""
-    output_dir = Path(output_dir)
-    model_dir = output_dir / "sparse" / "0"
-    timer = stages or Stages(output_dir)
-    if skip_mapping and mapping.is_complete(model_dir):
-        timer.skip("map")
-        rec: pycolmap.Reconstruction | None = pycolmap.Reconstruction(str(model_dir))
-    else:
-        logger.info("[map] %s mapping%s", mapper, " with GPS priors" if use_priors else "")
-        for key in ("rescue", "mapping_focal", "camera_model", "dropped_far_from_gps"):
-            timer.data.pop(key, None)
-        auto = camera_model == camera_models.AUTO
-        with pycolmap.Database.open(str(database_path)) as db:
-            num_db_images = db.num_images()
-        deadline = mapping.Deadline(mapping.default_time_limit(num_db_images)
-                                    if time_limit_s is None else time_limit_s)
-
-        def map_once(options: Mapping[str, Any] | None) -> pycolmap.Reconstruction | None:
-            with timer.timed("map"):
-                return mapping.run_mapping(database_path, image_dir, model_dir,
-                                           use_priors=use_priors, verbose=verbose,
-                                           options=options, mapper=mapper, notes=timer.data,
-                                           hold_focal=auto and hold_focal, deadline=deadline)
-
-        rec = camera_models.map_and_refine(map_once, mapper_options, timer, refine_lens=auto)
-        timer.data["map_time_limit"] = deadline.note()
-        if rec is not None and auto:
-            mapping.write_model(rec, model_dir)  # the refined lens
-        timer.data.pop("focal_vs_prior", None)
-        timer.data.pop("warnings", None)
-        if rec is not None:
-            table, warnings = camera_models.focal_against_prior(rec, database_path)
-            if "warning" in timer.data.get("camera_model", {}):  # a held focal not re-mapped
-                warnings.insert(0, timer.data["camera_model"]["warning"])
-            timer.data["focal_vs_prior"] = table
-            if warnings:
-                timer.data["warnings"] = warnings
-            for line in warnings:
-                logger.warning("warning: %s", line)
-
-    geo = None
-    if rec is not None and any(p is not None for p in gps.values()):
-        with timer.timed("georef"):
-            geo = georef.georegister(rec, gps, max_error=max_error, vertical=vertical)
-        if geo.registered:
-            dropped = georef.drop_suspects(rec, geo)
-            if dropped:
-                timer.data["dropped_far_from_gps"] = dropped
-                timer.save()  # the saved model no longer has them: a re-run must still know
-                logger.warning("warning: %d photo(s) were placed far from their GPS (misregistered, "
-                               "or a GPS glitch) and are left out: %s", len(dropped),
-                               ", ".join(f"{n} ({d:.0f} m)" for n, d in list(dropped.items())[:5]))
-            mapping.write_model(rec, model_dir)
-            s = geo.stats()
-            logger.info("[georef] registered to GPS (%d/%d inliers): horizontal residual "
-                        "median %.1f m, vertical median %.1f m", geo.num_inliers,
-                        len(geo.residuals), s["horizontal_m"]["median"],
-                        s["vertical_m"]["median"])
-    elif rec is not None:
-        geo = georef.GeoResult(None, False, "no image has GPS")
-        logger.warning("No image has GPS: the model is in an arbitrary frame and scale.")
-
-    with timer.timed("report"):
-        report.write_ply(rec, output_dir)
-    rep = report.build_report(rec, len(gps), geo, timer.timings, settings, resumed=timer.resumed)
-    for key in ("mapping_focal", "camera_model", "focal_vs_prior", "warnings", "rescue",
-                "dropped_far_from_gps", "steering", "map_time_limit"):
-        if key in timer.data:
-            rep[key] = timer.data[key]
-    shared = bool((rep.get("georegistration") or {}).get("cameras_share_view_direction"))
-    rep = {"verdict": verdict.decide(rep, gps_sigma_h, shared), **rep}  # first in the file
-    for line in rep["verdict"]["reasons"]:
-        logger.warning("[verdict] %s: %s", rep["verdict"]["verdict"], line)
-    report.write_json(output_dir / "report.json", rep)
-    logger.info("[report] %s", output_dir / "report.json")
-    export.write_all(output_dir, image_dir=image_dir)  # LAS, GeoJSON, KML, PNG, HTML; lists
-    return rec
 
 
 def main(conf: ReconstructConf, image_dir: str | Path, output_dir: str | Path
@@ -296,7 +201,7 @@ class _Run:
                                mapper_options=self.conf.mapper_options,
                                mapper=self.conf.mapper, camera_model=self.conf.camera_model,
                                hold_focal=self.conf.hold_focal, gps_sigma_h=self.conf.gps_std[0],
-                               time_limit_s=self.conf.map_time_limit)
+                               time_limit_s=self.conf.map_time_limit, recover=self.conf.recover)
         if rec is not None:
             self.stages.mark("map", key)
         return rec

@@ -1,0 +1,266 @@
+"""The map stage: map, refine the lens, geo-register, judge, recover, report.
+
+``map_and_register`` maps a database (``mapping``), refines the lens (``camera_model``),
+geo-registers to EXIF GPS (``georef``) and judges the model (``verdict``). When the verdict is
+not ``good`` it tries the recovery rungs (``RUNGS``, each a mapping of its own into
+``OUT/recovery/RUNG``, under the stage's one time limit) and keeps the best attempt by the same
+checks; every attempt is recorded in report.json (``recovery``). Then it writes the report and
+the survey outputs.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import pycolmap
+
+from .. import export
+from . import camera_model as camera_models
+from . import database, georef, mapping, report, verdict
+from .stages import Stages
+
+logger = logging.getLogger(__name__)
+
+# RANSAC inlier threshold (m) for the Sim3 to GPS: ~3x the horizontal GPS error.
+GEOREF_MAX_ERROR = 15.0
+RECOVER = ("auto", "always", "never")
+# What a mapping attempt leaves in its Stages' data, carried over from the attempt kept.
+ATTEMPT_KEYS = ("rescue", "mapping_focal", "camera_model", "focal_vs_prior", "warnings",
+                "dropped_far_from_gps")
+REPORT_KEYS = (*ATTEMPT_KEYS, "steering", "map_time_limit", "recovery")
+# The rungs, in order; each applies only where it changes something (``_rungs``).
+RUNGS = ("focal-held", "focal-refined", "strong-priors", "without-contradicting")
+MAX_LEFT_OUT_SHARE = 0.3  # "without-contradicting" leaves out at most this share of the photos
+
+
+class _Attempt:
+    """One way of mapping the database, into ``folder`` (its model in ``sparse/0``)."""
+
+    def __init__(self, name: str, folder: Path, stages: Stages, options: Mapping[str, Any],
+                 hold_focal: bool):
+        self.name, self.folder, self.stages = name, folder, stages
+        self.options, self.hold_focal = dict(options), hold_focal
+        self.rec: pycolmap.Reconstruction | None = None
+        self.geo: georef.GeoResult | None = None
+        self.report: dict[str, Any] = {}
+        self.seconds = 0.0
+
+    @property
+    def model_dir(self) -> Path:
+        return self.folder / "sparse" / "0"
+
+
+class _Stage:
+    """The settings every attempt shares."""
+
+    def __init__(self, database_path, image_dir, gps, use_priors, verbose, max_error, vertical,
+                 mapper, camera_model, gps_sigma_h, settings, deadline):
+        self.database_path, self.image_dir, self.gps = Path(database_path), Path(image_dir), gps
+        self.use_priors, self.verbose, self.max_error = use_priors, verbose, max_error
+        self.vertical, self.mapper, self.camera_model = vertical, mapper, camera_model
+        self.gps_sigma_h, self.settings, self.deadline = gps_sigma_h, settings, deadline
+
+    def map(self, a: _Attempt) -> None:
+        """Map, refine the lens and compare the focal with its prior, into ``a``."""
+        timer, auto = a.stages, self.camera_model == camera_models.AUTO
+        for key in ATTEMPT_KEYS:
+            timer.data.pop(key, None)
+        t0 = time.perf_counter()
+
+        def map_once(options: Mapping[str, Any] | None) -> pycolmap.Reconstruction | None:
+            with timer.timed("map"):
+                return mapping.run_mapping(self.database_path, self.image_dir, a.model_dir,
+                                           use_priors=self.use_priors, verbose=self.verbose,
+                                           options=options, mapper=self.mapper, notes=timer.data,
+                                           hold_focal=auto and a.hold_focal, deadline=self.deadline)
+
+        rec = camera_models.map_and_refine(map_once, a.options, timer, refine_lens=auto)
+        if rec is not None and auto:
+            mapping.write_model(rec, a.model_dir)  # the refined lens
+        if rec is not None:
+            table, warnings = camera_models.focal_against_prior(rec, self.database_path)
+            if "warning" in timer.data.get("camera_model", {}):  # a held focal not re-mapped
+                warnings.insert(0, timer.data["camera_model"]["warning"])
+            timer.data["focal_vs_prior"] = table
+            if warnings:
+                timer.data["warnings"] = warnings
+        a.rec, a.seconds = rec, time.perf_counter() - t0
+
+    def georegister(self, a: _Attempt) -> None:
+        rec, timer = a.rec, a.stages
+        if rec is None:
+            return
+        if not any(p is not None for p in self.gps.values()):
+            a.geo = georef.GeoResult(None, False, "no image has GPS")
+            return
+        with timer.timed("georef"):
+            a.geo = georef.georegister(rec, self.gps, max_error=self.max_error, vertical=self.vertical)
+        if a.geo.registered:
+            dropped = georef.drop_suspects(rec, a.geo)
+            if dropped:
+                timer.data["dropped_far_from_gps"] = dropped
+                timer.save()  # the saved model no longer has them: a re-run must still know
+            mapping.write_model(rec, a.model_dir)
+
+    def judge(self, a: _Attempt) -> None:
+        """``a.report``: report.json's content for the attempt, verdict first."""
+        timer = a.stages
+        rep = report.build_report(a.rec, len(self.gps), a.geo, timer.timings, self.settings,
+                                  resumed=timer.resumed)
+        for key in REPORT_KEYS:
+            if key in timer.data:
+                rep[key] = timer.data[key]
+        shared = bool((rep.get("georegistration") or {}).get("cameras_share_view_direction"))
+        a.report = {"verdict": verdict.decide(rep, self.gps_sigma_h, shared), **rep}
+
+    def attempt(self, a: _Attempt) -> _Attempt:
+        self.map(a)
+        self.georegister(a)
+        self.judge(a)
+        return a
+
+
+def _rank(a: _Attempt) -> tuple:
+    """Smaller is better: verdict, then photos placed consistently, then GPS residual."""
+    v = a.report["verdict"]
+    res = (a.report.get("gps_residuals") or {}).get("horizontal_m") or {}
+    order = {verdict.GOOD: 0, verdict.SUSPECT: 1, verdict.FAILED: 2}
+    return (order[v["verdict"]], -v["registered_consistent"], res.get("median", float("inf")))
+
+
+def _rungs(first: _Attempt, stage: _Stage, num_images: int) -> list[tuple[str, dict, bool]]:
+    """(name, mapper options, hold focal) of each rung that changes something, in order."""
+    out = []
+    auto = stage.camera_model == camera_models.AUTO
+    can_hold = auto and mapping.holds_focal(stage.database_path, stage.use_priors)
+    if can_hold and not first.hold_focal:
+        out.append(("focal-held", first.options, True))
+    elif auto and first.hold_focal:
+        out.append(("focal-refined", first.options, False))
+    if stage.use_priors and stage.mapper != "global":
+        out.append(("strong-priors", {**first.options, "use_robust_loss_on_prior_position": False},
+                    first.hold_focal))
+    off = first.report["verdict"]["inconsistent"]
+    if off and len(off) <= MAX_LEFT_OUT_SHARE * num_images and stage.mapper == "incremental":
+        with pycolmap.Database.open(str(stage.database_path)) as db:
+            keep = sorted(im.name for im in db.read_all_images() if im.name not in off)
+        out.append(("without-contradicting", {**first.options, "image_names": keep}, first.hold_focal))
+    return out
+
+
+def _record(a: _Attempt) -> dict[str, Any]:
+    v = a.report["verdict"]
+    return {"attempt": a.name, "verdict": v["verdict"], "placed": v["registered_consistent"],
+            "registered": a.report.get("registered", 0),
+            "gps_median_m": ((a.report.get("gps_residuals") or {}).get("horizontal_m") or {}).get("median"),
+            "first_reason": (v["reasons"] or [""])[0], "seconds": round(a.seconds, 1)}
+
+
+def _recover(first: _Attempt, stage: _Stage, output_dir: Path, num_images: int,
+             every: bool = False) -> _Attempt:
+    """Try the rungs after a first attempt that is not good (``every``: all of them, not
+    only until one is good); the best attempt by ``_rank``."""
+    tried, best = [first], first
+    for name, options, hold in _rungs(first, stage, num_images):
+        if stage.deadline.passed():
+            logger.warning("[recover] the map stage's time limit is reached: no further attempt")
+            break
+        folder = output_dir / "recovery" / name
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        logger.info("[recover] verdict %s: trying %s", best.report["verdict"]["verdict"], name)
+        a = stage.attempt(_Attempt(name, folder, Stages(folder), options, hold))
+        tried.append(a)
+        if a.rec is not None and _rank(a) < _rank(best):
+            best = a
+        if best.report["verdict"]["verdict"] == verdict.GOOD and not every:
+            break
+    first.stages.data["recovery"] = {"tried": [_record(a) for a in tried], "kept": best.name}
+    logger.info("[recover] kept %s (%s)", best.name, best.report["verdict"]["verdict"])
+    return best
+
+
+def map_and_register(database_path: str | Path, image_dir: str | Path, output_dir: str | Path,
+                     gps: Mapping[str, georef.LLA | None], use_priors: bool = True,
+                     verbose: bool = False, skip_mapping: bool = False,
+                     max_error: float = GEOREF_MAX_ERROR, vertical: str = "auto",
+                     stages: Stages | None = None,
+                     settings: Mapping[str, Any] | None = None,
+                     mapper_options: Mapping[str, Any] | None = None,
+                     mapper: str = "incremental", camera_model: str | None = None,
+                     hold_focal: bool = False,
+                     gps_sigma_h: float = database.DEFAULT_GPS_STD[0],
+                     time_limit_s: float | None = None,
+                     recover: str = "auto") -> pycolmap.Reconstruction | None:
+    """Map (unless ``skip_mapping`` and a model exists), geo-register, judge, write the report.
+
+    ``camera_model="auto"``: the database holds SIMPLE_RADIAL cameras; after mapping the model
+    is refined under OPENCV where that is safe (``camera_model.refine``). ``time_limit_s``
+    bounds every mapping pass and rung together (None: ``mapping.default_time_limit``; 0: no
+    limit). ``recover``: ``auto`` tries the recovery rungs when the verdict is not good,
+    ``always`` tries them all, ``never`` keeps the first model."""
+    output_dir = Path(output_dir)
+    timer = stages or Stages(output_dir)
+    with pycolmap.Database.open(str(database_path)) as db:
+        num_db_images = db.num_images()
+    deadline = mapping.Deadline(mapping.default_time_limit(num_db_images)
+                                if time_limit_s is None else time_limit_s)
+    stage = _Stage(database_path, image_dir, gps, use_priors, verbose, max_error, vertical,
+                   mapper, camera_model, gps_sigma_h, settings, deadline)
+    first = _Attempt("first", output_dir, timer, mapper_options or {}, hold_focal)
+    mapped = not (skip_mapping and mapping.is_complete(first.model_dir))
+    if mapped:
+        logger.info("[map] %s mapping%s", mapper, " with GPS priors" if use_priors else "")
+        timer.data.pop("recovery", None)
+        stage.map(first)
+        timer.data["map_time_limit"] = deadline.note()
+    else:
+        timer.skip("map")
+        first.rec = pycolmap.Reconstruction(str(first.model_dir))
+    stage.georegister(first)
+    stage.judge(first)
+    kept = first
+    wanted = recover == "always" or (recover == "auto" and
+                                     first.report["verdict"]["verdict"] != verdict.GOOD)
+    if mapped and wanted and first.rec is not None:
+        kept = _recover(first, stage, output_dir, num_db_images, every=recover == "always")
+        timer.add("map", sum(a["seconds"] for a in timer.data["recovery"]["tried"][1:]))
+        timer.data["map_time_limit"] = deadline.note()
+        if kept is not first:
+            shutil.rmtree(first.model_dir, ignore_errors=True)
+            shutil.copytree(kept.model_dir, first.model_dir)
+            for key in ATTEMPT_KEYS:
+                timer.data.pop(key, None)
+                if key in kept.stages.data:
+                    timer.data[key] = kept.stages.data[key]
+            timer.save()
+        first.rec, first.geo = kept.rec, kept.geo
+        stage.judge(first)  # the kept model, with the recovery record and the stage's times
+    rec, rep = first.rec, first.report
+    for line in rep.get("warnings") or []:
+        logger.warning("warning: %s", line)
+    if rep.get("dropped_far_from_gps"):
+        dropped = rep["dropped_far_from_gps"]
+        logger.warning("warning: %d photo(s) were placed far from their GPS (misregistered, or a "
+                       "GPS glitch) and are left out: %s", len(dropped),
+                       ", ".join(f"{n} ({d:.0f} m)" for n, d in list(dropped.items())[:5]))
+    if first.geo is not None and first.geo.registered:
+        s = first.geo.stats()
+        logger.info("[georef] registered to GPS (%d/%d inliers): horizontal residual median "
+                    "%.1f m, vertical median %.1f m", first.geo.num_inliers,
+                    len(first.geo.residuals), s["horizontal_m"]["median"], s["vertical_m"]["median"])
+    elif rec is not None and first.geo is not None and first.geo.reason == "no image has GPS":
+        logger.warning("No image has GPS: the model is in an arbitrary frame and scale.")
+    with timer.timed("report"):
+        report.write_ply(rec, output_dir)
+    rep["timings_s"] = dict(timer.timings)
+    for line in rep["verdict"]["reasons"]:
+        logger.warning("[verdict] %s: %s", rep["verdict"]["verdict"], line)
+    report.write_json(output_dir / "report.json", rep)
+    logger.info("[report] %s", output_dir / "report.json")
+    export.write_all(output_dir, image_dir=image_dir)  # LAS, GeoJSON, KML, PNG, HTML; lists
+    return rec
