@@ -43,7 +43,9 @@ def _synthetic(path: Path, n_images: int, n_kp: int, dim: int) -> list[str]:
     rng = np.random.default_rng(0)
     base = rng.normal(size=(n_kp, dim)).astype(np.float32)
     names = [f"img{i:03d}.jpg" for i in range(n_images)]
-    with h5io.open_output(path, "features", json.dumps({"output": f"feats-synthetic-n{n_kp}"})) as f:
+    # named as ALIKED-n16rot's features, so a steered matcher takes its shipped steerer
+    conf = {"output": f"feats-synthetic-n{n_kp}", "model": {"name": "aliked-n16rot"}}
+    with h5io.open_output(path, "features", json.dumps(conf)) as f:
         for name in names:
             d = base + rng.normal(size=base.shape).astype(np.float32)
             h5io.write_features(f, name, {"keypoints": rng.uniform(0, 1600, (n_kp, 2)),
@@ -93,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     pairs_path = pairs.write_pairs(pair_list, tmp / "pairs.txt")
 
     conf, matcher = confs.resolve(args.matcher)
+    conf, matcher = confs.bind_features(conf, matcher, h5io.read_conf(features))
     with h5io.open_input(features) as f:
         used = sorted({n for p in pair_list for n in p})
         feats = {n: torch.from_numpy(np.ascontiguousarray(h5io.read_features(f, n)["descriptors"].T))

@@ -1,0 +1,108 @@
+"""Hard simulated surveys with ground truth: what breaks real surveys, one row each.
+
+Each survey is rendered by ``drkf-sfm simulate-survey`` (same ground, camera and flight as the
+baseline, one difficulty changed), reconstructed by ``drkf-sfm reconstruct`` with the product's
+defaults, and scored against its truth: photos registered, median camera position error after
+the best similarity (m and share of the flying height), the verdict and its first reason, and
+the map stage's time. Resumes: finished surveys and reconstructions are reused::
+
+    python pipelines/bench_hard_surveys.py --output outputs/hard_surveys
+    python pipelines/bench_hard_surveys.py --output outputs/hard_surveys --only rolling-shutter
+
+Writes ``OUT/summary.json`` and ``OUT/summary.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("TQDM_MININTERVAL", "30")
+
+from drkf_sfm.atomic import write_json, write_text  # noqa: E402
+from drkf_sfm.sfm import reconstruct  # noqa: E402
+from drkf_sfm.sim import SimConf, pose_errors, simulate  # noqa: E402
+
+BASE = dict(photos=40, width=640, height=480, yaw_jitter=3.0, tilt_jitter=1.0, seed=7)
+SURVEYS: dict[str, dict] = {
+    "baseline": {},
+    "rolling-shutter": {"rolling_shutter": 0.06, "speed": 15.0},
+    "wide-lens": {"camera": "opencv", "k1": -0.08, "hfov": 84.0},
+    "crop-rows": {"texture": "rows"},
+    "low-overlap": {"overlap": 0.55, "sidelap": 0.45},
+    "gps-noise-drift": {"gps_noise": (4.0, 8.0), "gps_altitude_drift": 30.0},
+    "wrong-gps": {"wrong_gps": 3},
+    "yaw-roll": {"yaw_jitter": 12.0, "tilt_jitter": 4.0},
+}
+
+
+def run_one(name: str, out: Path, features: str, matcher: str) -> dict:
+    folder = out / name
+    conf = SimConf(**{**BASE, **SURVEYS[name]})
+    simulate(conf, folder / "survey", progress=False)
+    recon = folder / f"recon-{features}-{matcher}"
+    t0 = time.perf_counter()
+    rec = reconstruct.run(folder / "survey" / "images", recon, features=features, matcher=matcher,
+                          device="cpu")
+    wall = time.perf_counter() - t0
+    report = json.loads((recon / "report.json").read_text())
+    err = pose_errors(recon / "sparse" / "0", folder / "survey" / "truth.json") if rec else {}
+    v = report.get("verdict") or {}
+    return {"survey": name, "changes": SURVEYS[name], "photos": conf.photos,
+            "registered": report.get("registered", 0),
+            "placed_consistently": v.get("registered_consistent"),
+            "position_median_m": (err.get("position_m") or {}).get("median"),
+            "position_median_rel_altitude": (err.get("position_rel_altitude") or {}).get("median"),
+            "reprojection_error_px": report.get("mean_reprojection_error_px"),
+            "verdict": v.get("verdict"), "first_reason": (v.get("reasons") or [""])[0],
+            "map_s": (report.get("timings_s") or {}).get("map"), "wall_s": round(wall, 1)}
+
+
+def _f(value, spec: str, suffix: str = "", scale: float = 1.0) -> str:
+    return "" if value is None else f"{value * scale:{spec}}{suffix}"
+
+
+def markdown(rows: list[dict]) -> str:
+    head = ("| survey | features | registered | placed (GPS) | position error, median | "
+            "of flying height | reproj. px | verdict | map s |\n"
+            "|---|---|---|---|---|---|---|---|---|\n")
+    body = ""
+    for r in rows:
+        verdict = f"{r['verdict']}" + (f": {r['first_reason']}" if r["first_reason"] else "")
+        body += (f"| {r['survey']} | {r.get('features', 'drkf')} | {r['registered']}/{r['photos']} | "
+                 f"{r['placed_consistently']} | {_f(r['position_median_m'], '.2f', ' m')} | "
+                 f"{_f(r['position_median_rel_altitude'], '.2f', ' %', 100)} | "
+                 f"{_f(r['reprojection_error_px'], '.2f')} | {verdict} | {_f(r['map_s'], '.0f')} |\n")
+    return head + body
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--output", type=Path, default=Path("outputs/hard_surveys"))
+    p.add_argument("--only", default=None, help="comma-separated survey names")
+    p.add_argument("--features", default="drkf")
+    p.add_argument("--matcher", default="mutual-nn")
+    args = p.parse_args()
+    names = args.only.split(",") if args.only else list(SURVEYS)
+    summary_path = args.output / "summary.json"
+    old = json.loads(summary_path.read_text()) if summary_path.is_file() else {"rows": []}
+    rows = {(r["survey"], r.get("features", "drkf")): r for r in old["rows"]}
+    for name in names:
+        row = run_one(name, args.output, args.features, args.matcher)
+        row["features"] = args.features
+        rows[(name, args.features)] = row
+        print(json.dumps(row), flush=True)
+        ordered = [rows[k] for k in sorted(rows, key=lambda k: (list(SURVEYS).index(k[0]), k[1]))]
+        write_json(summary_path, {"command": "python pipelines/bench_hard_surveys.py " + " ".join(sys.argv[1:]),
+                                  "base": BASE, "rows": ordered})
+        write_text(args.output / "summary.md", markdown(ordered))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
