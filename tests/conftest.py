@@ -21,6 +21,7 @@ CALITERRA = SHARED / "datasets" / "caliterra" / "images"
 # GPS spread 44 x 30 m, far from a straight line.
 RECON_FEATURES = "drkf"
 RECON_MAX_KEYPOINTS = 2048
+ORTHO_GSD = 0.1
 CALITERRA_SUBSET = ["IMG_9388.jpg", "IMG_9389.jpg", "IMG_9390.jpg", "IMG_9391.jpg",
                     "IMG_9396.jpg", "IMG_9397.jpg", "IMG_9398.jpg", "IMG_9399.jpg"]
 
@@ -39,8 +40,9 @@ def caliterra_recon(tmp_path_factory):
         shutil.copy(CALITERRA / n, images / n)
     out = root / "out"
     t0 = time.perf_counter()
+    # the orthophoto at 10 cm (the photos' own pixel is 3.4 cm): the same code, a ninth of the time
     rec = reconstruct.run(images, out, features=RECON_FEATURES, pairs="gps", num_neighbors=7,
-                           max_keypoints=RECON_MAX_KEYPOINTS, device="cpu")
+                           max_keypoints=RECON_MAX_KEYPOINTS, device="cpu", ortho_gsd=ORTHO_GSD)
     return {"images": images, "out": out, "rec": rec, "seconds": time.perf_counter() - t0}
 
 

@@ -2,7 +2,8 @@
 
 ``write_all(OUT)`` reads the model, report.json, database and the photos' EXIF and writes
 ``points.laz`` / ``points.las`` (georeferenced, map CRS), ``cameras.geojson``, ``cameras.kml``,
-``overview.png`` and ``report.html`` beside them, then logs every output file of the folder. Called at the end
+``overview.png``, the surface model ``dsm.tif`` and ``orthophoto.tif`` (``ortho``) and
+``report.html`` beside them, then logs every output file of the folder. Called at the end
 of ``reconstruct`` / ``map`` and by ``drkf-sfm export``. See docs/outputs.md.
 """
 
@@ -13,6 +14,8 @@ import logging
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from .. import atomic
 from ..errors import UserError
 
@@ -20,8 +23,9 @@ logger = logging.getLogger(__name__)
 
 STATE_NAME = "export.json"
 # Every file or folder a run can leave in OUT, in the order they are listed (docs/outputs.md).
-OUTPUT_FILES = ("sparse/0", "points.laz", "points.las", "points.ply", "cameras.geojson",
-                "cameras.kml", "report.json", "report.html", "overview.png", "database.db",
+OUTPUT_FILES = ("sparse/0", "orthophoto.tif", "dsm.tif", "points.laz", "points.las", "points.ply",
+                "cameras.geojson", "cameras.kml", "report.json", "report.html", "overview.png",
+                "database.db",
                 "features.h5", "matches.h5", "pairs.txt", "state.json", STATE_NAME,
                 "sparse/models")
 
@@ -76,13 +80,16 @@ def _record_left_out(output_dir: Path, survey, line: str) -> None:
 
 
 def write_all(output_dir: str | Path, image_dir: str | Path | None = None,
-              crs: str | None = None, strict: bool = False) -> list[Path]:
+              crs: str | None = None, strict: bool = False, ortho: bool | None = None,
+              ortho_gsd: float | None = None) -> list[Path]:
     """Write every export of a reconstruct output folder; returns the files written.
 
     ``image_dir``: the photos (EXIF GPS); None takes the folder the last export used.
     ``crs``: map CRS (``EPSG:XXXX``); None keeps a CRS asked for at the last export, else the
     survey's UTM zone. With ``strict`` False (inside ``reconstruct``) a failing export is
     logged and skipped, so a finished reconstruction is never lost to it; ``strict`` raises.
+    ``ortho``: write dsm.tif and orthophoto.tif (None: as the last export, else yes);
+    ``ortho_gsd``: the orthophoto's pixel in map units (None: the photos' own).
     """
     from . import figures, geojson, html_report, kml, las, survey as survey_mod
 
@@ -122,8 +129,14 @@ def write_all(output_dir: str | Path, image_dir: str | Path | None = None,
     attempt("cameras (GeoJSON)", lambda: geojson.write(survey))
     attempt("cameras (KML)", lambda: kml.write(survey))
     attempt("top view (PNG)", lambda: figures.write_overview(survey))
+    ortho = prev.get("ortho", True) if ortho is None else ortho
+    ortho_info: dict = {}
+    if ortho:
+        attempt("surface model and orthophoto (GeoTIFF)",
+                lambda: _ortho(survey, ortho_gsd or prev.get("ortho_gsd"), ortho_info, written))
     state = {"image_dir": str(Path(image_dir).resolve()) if image_dir else None,
-             "crs_requested": requested,
+             "crs_requested": requested, "ortho": ortho, "ortho_gsd": ortho_gsd or prev.get("ortho_gsd"),
+             **({"orthophoto": ortho_info} if ortho_info else {}),
              "crs": survey.frame.crs_name if survey.frame is not None else None,
              "files": [p.name for p in written] + [html_report.NAME]}
     atomic.write_json(output_dir / STATE_NAME, state)
@@ -132,6 +145,28 @@ def write_all(output_dir: str | Path, image_dir: str | Path | None = None,
             lambda: html_report.write(survey, sorted(set(files), key=files.index)))
     log_outputs(output_dir)
     return written
+
+
+def _ortho(survey, gsd: float | None, info: dict, written: list[Path]) -> Path | None:
+    """dsm.tif, then orthophoto.tif on it; ``info`` gets what they were made of."""
+    import time
+
+    from . import dsm, orthophoto
+
+    if survey.rec is None or survey.frame is None:
+        logger.info("[export] no surface model or orthophoto: the model is not geo-registered")
+        return None
+    if survey.image_dir is None:
+        logger.warning("[export] no orthophoto: the photo folder is not known (pass --images)")
+        return None
+    t0 = time.perf_counter()
+    ground = float(np.median([p.xyz[2] for p in survey.rec.points3D.values()]))
+    surface = dsm.build(survey, orthophoto.survey_gsd(survey, ground))
+    written.append(dsm.write(surface, survey.output_dir / dsm.NAME))
+    path, made = orthophoto.write(survey, surface, survey.output_dir / orthophoto.NAME, gsd)
+    info.update(made, dsm_cell_m=round(surface.cell, 3), dsm_smoothing_m=round(surface.smoothing_m, 2),
+                seconds=round(time.perf_counter() - t0, 1))
+    return path
 
 
 def write_overview(output_dir: str | Path, image_dir: str | Path | None = None) -> Path:

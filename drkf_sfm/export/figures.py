@@ -115,6 +115,40 @@ def top_view(survey: Survey) -> str:
     return _png(_top_view_figure(survey))
 
 
+def orthophoto_view(survey: Survey, max_side: int = 1100) -> str | None:
+    """The orthophoto (read from its overviews) with the camera centres and GPS over it, in
+    map coordinates; None when there is none."""
+    path = survey.output_dir / "orthophoto.tif"
+    if not path.is_file() or survey.frame is None:
+        return None
+    import rasterio
+
+    with rasterio.open(path) as src:
+        f = max(1.0, max(src.width, src.height) / max_side)
+        rgba = src.read(out_shape=(4, max(1, int(src.height / f)), max(1, int(src.width / f))))
+        b = src.bounds
+    img = np.moveaxis(rgba, 0, -1)
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 8 * img.shape[0] / max(img.shape[1], 1) + 0.6))
+    ax.imshow(img, extent=(b.left, b.right, b.bottom, b.top), interpolation="bilinear")
+    reg = [p for p in survey.photos if p.centre_lla is not None]
+    if reg:
+        c = survey.frame.lla_to_map(np.array([p.centre_lla for p in reg]))
+        ax.scatter(c[:, 0], c[:, 1], c="tab:blue", s=14, edgecolors="white", linewidths=0.5,
+                   label="camera centres")
+    gps = [p.gps for p in survey.photos if p.gps is not None]
+    if gps:
+        g = survey.frame.lla_to_map(np.array(gps, dtype=float))
+        ax.scatter(g[:, 0], g[:, 1], marker="x", c="tab:red", s=16, label="EXIF GPS")
+    ax.set_xlabel(f"easting ({survey.frame.crs_name})")
+    ax.set_ylabel("northing")
+    ax.ticklabel_format(useOffset=False, style="plain")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return _png(fig)
+
+
 def write_overview(survey: Survey) -> Path:
     """The top view as ``overview.png`` in the survey's output folder (atomic)."""
     path = survey.output_dir / "overview.png"

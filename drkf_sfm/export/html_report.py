@@ -95,6 +95,22 @@ def _verdict(survey: Survey) -> str:
             + (_table(["photo not counted as placed", "why"], off) if off else ""))
 
 
+def _orthophoto(survey: Survey) -> list[str]:
+    """The orthophoto with the cameras over it, and what it was made of (export.json)."""
+    b64 = figures.orthophoto_view(survey)
+    if b64 is None:
+        return []
+    try:
+        info = json.loads((survey.output_dir / "export.json").read_text()).get("orthophoto") or {}
+    except (OSError, ValueError):
+        info = {}
+    line = (f'<p class="sub">{_e(info.get("width"))} x {_e(info.get("height"))} px at '
+            f'{_e(info.get("gsd_m"))} m from {_e(info.get("photos_used"))} photos; surface model '
+            f'cells of {_e(info.get("dsm_cell_m"))} m, smoothed at {_e(info.get("dsm_smoothing_m"))} m '
+            f'(orthophoto.tif, dsm.tif)</p>') if info else ""
+    return ["<h2>Orthophoto</h2>", line, _fig(b64, "orthophoto")]
+
+
 def _warnings(survey: Survey) -> str:
     return "".join(f'<p class="bad">Warning: {_e(w)}</p>'
                    for w in survey.report.get("warnings") or [])
@@ -231,6 +247,7 @@ def build(survey: Survey, files: list[str] = ()) -> str:
         "<h2>Geo-registration</h2>", _georef(survey),
         "<h2>Time per stage</h2>", _timings(survey),
         "<h2>Top view: cameras against GPS</h2>", _fig(figures.top_view(survey), "top view"),
+        *_orthophoto(survey),
         "<h2>3D view</h2>", _viewer(survey),
         "<h2>Reprojection error and track length</h2>",
         _fig(figures.histograms(survey), "histograms"),

@@ -58,6 +58,10 @@ def _add_keep_going(p: argparse.ArgumentParser) -> None:
                    help="when the verdict is not good, map again another way (focal held or "
                         "freed, stronger GPS priors, photos that contradict their GPS left out) "
                         "and keep the best attempt (default auto; always: try every rung)")
+    p.add_argument("--no-ortho", action="store_true",
+                   help="do not write the surface model dsm.tif and orthophoto.tif")
+    p.add_argument("--ortho-gsd", type=float, default=None, metavar="METRES",
+                   help="the orthophoto's pixel size (default: the photos' ground sample distance)")
     p.add_argument("--map-time-limit", type=float, default=None, metavar="SECONDS",
                    help="stop mapping (every pass included) after this long and keep the model "
                         "built so far (default: 20 s + 4 s a photo; 0: no limit)")
@@ -170,7 +174,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
         gps_std=tuple(args.gps_std), georef_vertical=args.georef_vertical,
         mapper=args.mapper, mapper_options=_parse_options(args.mapper_option),
         hold_focal=args.hold_focal, executor=args.executor, cluster=args.cluster,
-        map_time_limit=args.map_time_limit, recover=args.recover)
+        map_time_limit=args.map_time_limit, recover=args.recover, ortho=not args.no_ortho,
+        ortho_gsd=args.ortho_gsd)
     rec = reconstruct.main(conf, args.images, args.output)
     if rec is None:
         print("drkf-sfm reconstruct: no model could be built; see report.json")
@@ -235,7 +240,8 @@ def _map(args: argparse.Namespace) -> int:
                                            else args.camera_model,
                                            hold_focal=args.hold_focal,
                                            time_limit_s=args.map_time_limit,
-                                           recover=args.recover)
+                                           recover=args.recover, ortho=not args.no_ortho,
+                                           ortho_gsd=args.ortho_gsd)
     if rec is None:
         print("drkf-sfm map: no model could be built")
         return 1

@@ -195,14 +195,16 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                      hold_focal: bool = False,
                      gps_sigma_h: float = database.DEFAULT_GPS_STD[0],
                      time_limit_s: float | None = None,
-                     recover: str = "auto") -> pycolmap.Reconstruction | None:
+                     recover: str = "auto", ortho: bool = True,
+                     ortho_gsd: float | None = None) -> pycolmap.Reconstruction | None:
     """Map (unless ``skip_mapping`` and a model exists), geo-register, judge, write the report.
 
     ``camera_model="auto"``: the database holds SIMPLE_RADIAL cameras; after mapping the model
     is refined under OPENCV where that is safe (``camera_model.refine``). ``time_limit_s``
     bounds every mapping pass and rung together (None: ``mapping.default_time_limit``; 0: no
     limit). ``recover``: ``auto`` tries the recovery rungs when the verdict is not good,
-    ``always`` tries them all, ``never`` keeps the first model."""
+    ``always`` tries them all, ``never`` keeps the first model. ``ortho``, ``ortho_gsd``: the
+    surface model and orthophoto of the exports (``export.write_all``)."""
     output_dir = Path(output_dir)
     timer = stages or Stages(output_dir)
     with pycolmap.Database.open(str(database_path)) as db:
@@ -262,5 +264,6 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
         logger.warning("[verdict] %s: %s", rep["verdict"]["verdict"], line)
     report.write_json(output_dir / "report.json", rep)
     logger.info("[report] %s", output_dir / "report.json")
-    export.write_all(output_dir, image_dir=image_dir)  # LAS, GeoJSON, KML, PNG, HTML; lists
+    # LAS, GeoJSON, KML, PNG, DSM, orthophoto, HTML; lists the files
+    export.write_all(output_dir, image_dir=image_dir, ortho=ortho, ortho_gsd=ortho_gsd)
     return rec

@@ -68,6 +68,8 @@ class ReconstructConf:
     # seconds for the map stage, every pass included; None: mapping.default_time_limit, 0: none
     map_time_limit: float | None = None
     recover: str = "auto"  # auto | always | never: the recovery rungs (map_stage.RUNGS)
+    ortho: bool = True  # dsm.tif and orthophoto.tif (export.dsm, export.orthophoto)
+    ortho_gsd: float | None = None  # the orthophoto's pixel (m); None: the photos' own
     executor: str = "local"  # local | dask | ray: where extraction and matching compute
     cluster: str | None = None  # the Dask scheduler / Ray head; None: a local cluster
     device: str = "auto"
@@ -201,7 +203,8 @@ class _Run:
                                mapper_options=self.conf.mapper_options,
                                mapper=self.conf.mapper, camera_model=self.conf.camera_model,
                                hold_focal=self.conf.hold_focal, gps_sigma_h=self.conf.gps_std[0],
-                               time_limit_s=self.conf.map_time_limit, recover=self.conf.recover)
+                               time_limit_s=self.conf.map_time_limit, recover=self.conf.recover,
+                               ortho=self.conf.ortho, ortho_gsd=self.conf.ortho_gsd)
         if rec is not None:
             self.stages.mark("map", key)
         return rec
