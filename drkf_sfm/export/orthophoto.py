@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ..grid import interp_matrix, upsample
 from .dsm import Surface, footprints
 from .survey import Survey
 
@@ -30,6 +31,7 @@ logger = logging.getLogger(__name__)
 
 NAME = "orthophoto.tif"
 TILE = 512
+STEP = 4              # projections computed every STEP-th pixel of a tile, interpolated between
 BLEND = 0.04          # photos within this score of the best are blended
 PHOTO_CACHE = 12
 GAIN_RANGE = (0.7, 1.4)
@@ -85,20 +87,28 @@ class _ToModel:
         return (xyz - self.centre) @ self.coef[:3] + self.coef[3]
 
 
-def _project(survey: Survey, name: str, enu: np.ndarray):
-    """(pixel u, v (COLMAP convention) and score) of ENU points in photo ``name``; NaN and
-    -inf where the photo does not see them."""
+def _project(survey: Survey, name: str, enu: np.ndarray, up=None):
+    """(pixel u, v (COLMAP convention) and score) of ENU points in photo ``name``; the score
+    is -inf where the photo does not see them. ``up``: (rows, cols) interpolation matrices
+    when ``enu`` is the coarse grid of a tile (``grid.interp_matrix``); the result is then the
+    tile's full grid, the projection being smooth between the samples."""
     im = survey.rec.find_image_with_name(name)
     cam = survey.rec.cameras[im.camera_id]
     pose = im.cam_from_world()
     pc = enu @ pose.rotation.matrix().T + pose.translation
     front = pc[:, 2] > 1e-6
-    uv = np.full((len(enu), 2), np.nan)
+    uv = np.full((len(enu), 2), -1e6)  # far outside: interpolates to outside, never NaN
     if front.any():
         uv[front] = cam.img_from_cam(pc[front])
-    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height)
     ray = enu - im.projection_center()
     cos_nadir = -ray[:, 2] / np.maximum(np.linalg.norm(ray, axis=1), 1e-9)
+    if up is not None:
+        rows, cols = up
+        shape = (rows.shape[1], cols.shape[1])
+        u, v, cos_nadir, front = (upsample(x.reshape(shape), rows, cols).ravel()
+                                  for x in (uv[:, 0], uv[:, 1], cos_nadir, front.astype(np.float32)))
+        uv, front = np.stack([u, v], 1).astype(np.float64), front > 0.999
+    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height)
     half = 0.5 * np.hypot(cam.width, cam.height)
     r2 = ((uv[:, 0] - cam.width / 2) ** 2 + (uv[:, 1] - cam.height / 2) ** 2) / half ** 2
     score = np.where(inside, cos_nadir * (1 - 0.5 * r2), -np.inf)
@@ -106,18 +116,19 @@ def _project(survey: Survey, name: str, enu: np.ndarray):
 
 
 def _render(survey: Survey, photos: _Photos, names: list[str], enu: np.ndarray, shape,
-            gains: dict[str, float] | None) -> tuple[np.ndarray, np.ndarray, dict]:
-    """(BGR float (h, w, 3), alpha weight sum (h, w), {photo: (mean BGR where it won, pixels)})."""
+            gains: dict[str, float] | None, up=None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(BGR float (h, w, 3), alpha weight sum (h, w), {photo: (mean BGR where it won, pixels)})
+    of the ground points ``enu`` (the tile's coarse grid with ``up``, see ``_project``)."""
     h, w = shape
     projected = {}
-    best = np.full(len(enu), -np.inf)
+    best = np.full(h * w, -np.inf)
     for name in names:
-        uv, score = _project(survey, name, enu)
+        uv, score = _project(survey, name, enu, up)
         if np.isfinite(score).any():
             projected[name] = (uv, score)
             np.maximum(best, score, out=best)
-    colour = np.zeros((len(enu), 3), np.float32)
-    total = np.zeros(len(enu), np.float32)
+    colour = np.zeros((h * w, 3), np.float32)
+    total = np.zeros(h * w, np.float32)
     won = {}
     for name, (uv, score) in projected.items():
         with np.errstate(invalid="ignore"):  # -inf - -inf where no photo sees the ground
@@ -215,14 +226,21 @@ def write(survey: Survey, surface: Surface, path: Path, gsd: float | None = None
                     ys = north - (r + np.arange(h) + 0.5) * gsd
                     gx, gy = np.meshgrid(xs, ys)
                     gz = surface.height_at(gx, gy)
+                    rows, cols = interp_matrix(h, STEP), interp_matrix(w, STEP)
+                    cxs = west + (c + np.arange(cols.shape[1]) * STEP + 0.5) * gsd
+                    cys = north - (r + np.arange(rows.shape[1]) * STEP + 0.5) * gsd
+                    cx, cy = np.meshgrid(cxs, cys)
+                    cz = surface.height_at(cx, cy)
+                    cz = np.where(np.isfinite(cz), cz, np.nanmedian(gz) if np.isfinite(gz).any() else 0.0)
                     tile_box = (xs[0], ys[-1], xs[-1], ys[0])
                     names = [n for n, b in boxes.items() if b[0] <= tile_box[2] and b[2] >= tile_box[0]
                              and b[1] <= tile_box[3] and b[3] >= tile_box[1]]
                     rgba = np.zeros((4, h, w), np.uint8)
                     ground = np.isfinite(gz)
                     if names and ground.any():
-                        xyz = np.c_[gx.ravel(), gy.ravel(), np.nan_to_num(gz).ravel()]
-                        bgr, total, won = _render(survey, photos, names, to_model(xyz), (h, w), gains)
+                        xyz = np.c_[cx.ravel(), cy.ravel(), cz.ravel()]
+                        bgr, total, won = _render(survey, photos, names, to_model(xyz), (h, w), gains,
+                                                  (rows, cols))
                         seen = ground & (total > 0)
                         rgb = np.clip(np.nan_to_num(bgr[..., ::-1]), 0, 255).astype(np.uint8)
                         rgba[:3] = np.where(seen, rgb.transpose(2, 0, 1), 0)

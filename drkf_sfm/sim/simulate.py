@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from ..atomic import write_json
 from ..errors import UserError
+from ..grid import interp_matrix
 from ..sfm import georef
 from . import exif_writer
 from .flight import Camera, Plan, lawnmower
@@ -37,18 +38,6 @@ DEFAULT_TEXTURE_SURVEYS = ("seneca", "lewis")
 TEXTURE_PHOTOS = 48             # photos sampled for the tile bank
 TILES = 192
 GRID = 8                        # ray-casting grid step in pixels (see Scene.ground_points)
-
-
-def _interp_matrix(n: int, step: int) -> np.ndarray:
-    """(n, m) linear interpolation from samples at 0, step, 2 step, ... to 0 .. n - 1."""
-    m = -(-(n - 1) // step) + 1
-    pos = np.arange(n) / step
-    lo = np.minimum(np.floor(pos).astype(int), m - 2)
-    w = (pos - lo).astype(np.float32)
-    a = np.zeros((n, m), np.float32)
-    a[np.arange(n), lo] = 1 - w
-    a[np.arange(n), lo + 1] = w
-    return a
 
 
 @dataclass
@@ -173,7 +162,7 @@ class Scene:
             self._rays = self.camera.pixel_rays(step=GRID).reshape(-1, 3)
             h, w = self.camera.height, self.camera.width
             # exact bilinear upsampling of the coarse grid as two small dense matrices
-            self._up = (_interp_matrix(h, GRID), _interp_matrix(w, GRID))
+            self._up = (interp_matrix(h, GRID), interp_matrix(w, GRID))
         return self._rays
 
     def ground_points(self, i: int) -> tuple[np.ndarray, np.ndarray]:
