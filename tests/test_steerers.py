@@ -21,6 +21,12 @@ from conftest import CALITERRA  # noqa: E402
 needs_data = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra images not available")
 
 
+def shipped_order() -> int:
+    from drkf_sfm.steerers import resolve
+
+    return resolve("aliked-n16rot").order
+
+
 def _rotation_steerer(d: int = 8, seed: int = 0) -> Steerer:
     """An exact C4 steerer: S a random orthogonal map with S^4 = I (2-D blocks turned 90 deg)."""
     rng = np.random.default_rng(seed)
@@ -94,11 +100,12 @@ def test_a_real_photo_and_its_quarter_turns_recover_the_power():
     gray = gray if gray.ndim == 2 else gray.mean(2).astype(np.uint8)
     ex = get_extractor("aliked-n16rot", max_keypoints=512, device="cpu")
     matcher = SteeredMutualNN({"steerer": "aliked-n16rot"})
+    per_quarter = matcher.steerer.order // 4  # powers are steps of 360 / order degrees
     f0 = matcher.prepare({"descriptors": torch.from_numpy(ex(gray)["descriptors"])})
     for k in range(4):
         f1 = matcher.prepare({"descriptors": torch.from_numpy(ex(np.ascontiguousarray(np.rot90(gray, k)))["descriptors"])})
         m0, _, info = matcher.match(f0, f1)
-        assert info["steer_power"] == k
+        assert info["steer_power"] == k * per_quarter
         assert (m0 >= 0).sum() > 150
 
 
@@ -132,7 +139,7 @@ def test_matching_stage_records_the_power_per_pair(tmp_path):
     out = match.main("mutual-nn-steered", tmp_path / "pairs.txt", feats, tmp_path / "m.h5")
     with h5io.open_input(out) as f:
         key, _ = h5io.find_pair(f, "a.png", "b.png")
-        assert int(f[key].attrs["steer_power"]) == 3
+        assert int(f[key].attrs["steer_power"]) == 3 * shipped_order() // 4
     recorded = h5io.read_conf(out)
     assert recorded["steerer"] == "aliked-n16rot" and recorded["version"]
     assert confs.make_conf("mutual-nn-steered-subset")["output"].endswith("-subset1024")
