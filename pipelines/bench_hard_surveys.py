@@ -2,7 +2,7 @@
 
 Each survey is rendered by ``drkf-sfm simulate-survey`` (same ground, camera and flight as the
 baseline, one difficulty changed), reconstructed by ``drkf-sfm reconstruct`` with the product's
-defaults, and scored against its truth: photos registered, median camera position error after
+defaults (but ``NEIGHBOURS`` GPS pairs per photo), and scored against its truth: photos registered, median camera position error after
 the best similarity (m and share of the flying height), the verdict and its first reason, and
 the map stage's time. Resumes: finished surveys and reconstructions are reused::
 
@@ -28,7 +28,8 @@ from drkf_sfm.atomic import write_json, write_text  # noqa: E402
 from drkf_sfm.sfm import reconstruct  # noqa: E402
 from drkf_sfm.sim import SimConf, pose_errors, simulate  # noqa: E402
 
-BASE = dict(photos=40, width=640, height=480, yaw_jitter=3.0, tilt_jitter=1.0, seed=7)
+BASE = dict(photos=30, width=640, height=480, yaw_jitter=3.0, tilt_jitter=1.0, seed=7)
+NEIGHBOURS = 12  # GPS pairs per photo (the default 20 is most of a 30-photo survey)
 SURVEYS: dict[str, dict] = {
     "baseline": {},
     "rolling-shutter": {"rolling_shutter": 0.06, "speed": 15.0},
@@ -48,7 +49,7 @@ def run_one(name: str, out: Path, features: str, matcher: str) -> dict:
     recon = folder / f"recon-{features}-{matcher}"
     t0 = time.perf_counter()
     rec = reconstruct.run(folder / "survey" / "images", recon, features=features, matcher=matcher,
-                          device="cpu")
+                          device="cpu", num_neighbors=NEIGHBOURS)
     wall = time.perf_counter() - t0
     report = json.loads((recon / "report.json").read_text())
     err = pose_errors(recon / "sparse" / "0", folder / "survey" / "truth.json") if rec else {}

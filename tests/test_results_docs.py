@@ -13,9 +13,7 @@ INDEX = REPO / "docs" / "results.md"
 MAX_INDEX_LINES = 320
 
 # Links that are known not to resolve yet, with the reason; anything else that does not is a failure.
-PENDING = {
-    ("docs/pipeline.md", "results.md#steerers"): "the steered matcher's results are not written yet",
-}
+PENDING: dict[tuple[str, str], str] = {}  # (file, link) -> why it may not resolve yet
 
 _FENCE = re.compile(r"^\s*(```|~~~)")
 _HEADING = re.compile(r"^(#{1,6})\s+(.*?)\s*#*\s*$")

@@ -1,0 +1,130 @@
+"""The orthophoto and surface model against a simulated survey's truth.
+
+A survey is rendered (``simulate-survey``: known terrain and ground texture), reconstructed
+with the product's defaults, and its ``dsm.tif`` and ``orthophoto.tif`` compared with the truth:
+
+* DSM: the height error of every cell that holds points, against the terrain at the cell's
+  centre (median and 90 %, and as a share of the flying height);
+* orthophoto: checkpoints on a grid; at each, the true ground texture is rendered for the same
+  pixels and the shift between it and the orthophoto measured by phase correlation
+  (``cv2.phaseCorrelate``); the geolocation error is the median shift, in ground pixels (GSD),
+  over the checkpoints whose correlation peak is clear.
+
+    python pipelines/bench_ortho.py --output outputs/bench_ortho [--photos 36]
+
+Prints one JSON line and writes ``bench_ortho.json`` in the scored output folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("TQDM_MININTERVAL", "30")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drkf_sfm.atomic import write_json  # noqa: E402
+from drkf_sfm.sfm import reconstruct  # noqa: E402
+from drkf_sfm.sim import Scene, SimConf, simulate  # noqa: E402
+
+PATCH = 96
+MIN_RESPONSE = 0.15
+
+
+def score(out: Path, survey_dir: Path) -> dict:
+    """The DSM's and the orthophoto's errors of the reconstruction in ``out`` against the truth
+    of the simulated survey in ``survey_dir``."""
+    import rasterio
+    from drkf_sfm.export.crs import Frame
+
+    truth = json.loads((survey_dir / "truth.json").read_text())
+    conf = SimConf(**{k: tuple(v) if isinstance(v, list) else v for k, v in truth["conf"].items()})
+    scene = Scene(conf)
+    report = json.loads((out / "report.json").read_text())
+    origin = report["georegistration"]["origin"]
+    frame = Frame.for_origin((origin["lat"], origin["lon"], origin["alt"]))
+    truth_frame = Frame.for_origin(tuple(conf.origin))
+
+    def to_truth_enu(xyz_map: np.ndarray) -> np.ndarray:
+        """Map coordinates -> the simulator's ENU frame (where its terrain and texture live)."""
+        return truth_frame.lla_to_enu(frame.map_to_lla(xyz_map))
+
+    with rasterio.open(out / "dsm.tif") as d:
+        z = d.read(1)
+        tags = d.tags()
+        cells = np.argwhere(z != d.nodata)
+        xs, ys = rasterio.transform.xy(d.transform, cells[:, 0], cells[:, 1])
+    pts = to_truth_enu(np.c_[xs, ys, z[cells[:, 0], cells[:, 1]]])
+    dz = np.abs(pts[:, 2] - scene.terrain.height(pts[:, 0], pts[:, 1]))
+    with rasterio.open(out / "orthophoto.tif") as o:
+        rgba = o.read()
+        transform, gsd = o.transform, o.res[0]
+    gray = cv2.cvtColor(np.moveaxis(rgba[:3], 0, -1), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    alpha = rgba[3] > 0
+    h, w = gray.shape
+    shifts, responses = [], []
+    win = cv2.createHanningWindow((PATCH, PATCH), cv2.CV_32F)
+    for r in range(PATCH, h - PATCH, PATCH * 2):
+        for c in range(PATCH, w - PATCH, PATCH * 2):
+            if not alpha[r:r + PATCH, c:c + PATCH].all():
+                continue
+            rr, cc = np.mgrid[r:r + PATCH, c:c + PATCH]
+            mx, my = rasterio.transform.xy(transform, rr.ravel(), cc.ravel())
+            enu = to_truth_enu(np.c_[mx, my, np.zeros(len(mx))])
+            patch = scene.texture.sample(enu[:, 0], enu[:, 1]).reshape(PATCH, PATCH, 3)
+            patch = cv2.cvtColor(patch.astype(np.float32), cv2.COLOR_BGR2GRAY)
+            (dx, dy), resp = cv2.phaseCorrelate(patch, gray[r:r + PATCH, c:c + PATCH], win)
+            responses.append(resp)
+            if resp >= MIN_RESPONSE:
+                shifts.append((dx, dy))
+    shifts = np.array(shifts).reshape(-1, 2)
+    dist = np.hypot(shifts[:, 0], shifts[:, 1])
+    export = json.loads((out / "export.json").read_text()).get("orthophoto", {})
+    focal = next(iter((report.get("focal_vs_prior") or {}).values()), {})
+    return {"photos": conf.photos, "registered": report["registered"],
+            "verdict": report["verdict"]["verdict"], "altitude_m": conf.altitude,
+            "focal_vs_truth": focal.get("ratio"),
+            "dsm_cells_with_points_median_error_m": float(np.median(dz)) if len(dz) else None,
+            "dsm_error_90_m": float(np.percentile(dz, 90)) if len(dz) else None,
+            "dsm_median_error_share_of_altitude": float(np.median(dz) / conf.altitude) if len(dz) else None,
+            "dsm_smoothing_m": float(tags.get("smoothing_m", "nan")),
+            "ortho_gsd_m": gsd, "checkpoints": len(responses), "checkpoints_matched": len(dist),
+            "ortho_geolocation_median_gsd": float(np.median(dist)) if len(dist) else None,
+            "ortho_geolocation_90_gsd": float(np.percentile(dist, 90)) if len(dist) else None,
+            "ortho_median_shift_gsd": [float(v) for v in np.median(shifts, 0)] if len(dist) else None,
+            "ortho_seconds": export.get("seconds"), "map_s": report["timings_s"].get("map")}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--output", type=Path, default=Path("outputs/bench_ortho"))
+    p.add_argument("--photos", type=int, default=36)
+    p.add_argument("--seed", type=int, default=11)
+    p.add_argument("--score", type=Path, default=None, metavar="OUT",
+                   help="only score this output folder of the same survey (e.g. a 'map' run)")
+    args = p.parse_args()
+    conf = SimConf(photos=args.photos, width=640, height=480, seed=args.seed, yaw_jitter=3.0)
+    survey_dir = args.output / "survey"
+    simulate(conf, survey_dir, progress=False)
+    out, wall = args.score, None
+    if out is None:
+        out = args.output / "recon"
+        t0 = time.perf_counter()
+        reconstruct.run(survey_dir / "images", out, device="cpu")
+        wall = round(time.perf_counter() - t0, 1)
+    row = {**score(out, survey_dir), "folder": str(out), "reconstruct_wall_s": wall,
+           "command": "python pipelines/bench_ortho.py " + " ".join(sys.argv[1:])}
+    print(json.dumps(row))
+    write_json(out / "bench_ortho.json", row)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
