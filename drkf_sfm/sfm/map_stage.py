@@ -35,6 +35,7 @@ REPORT_KEYS = (*ATTEMPT_KEYS, "steering", "map_time_limit", "recovery")
 # The rungs, in order; each applies only where it changes something (``_rungs``).
 RUNGS = ("focal-held", "focal-refined", "strong-priors", "without-contradicting")
 MAX_LEFT_OUT_SHARE = 0.3  # "without-contradicting" leaves out at most this share of the photos
+MIN_TIME_SHARE = 0.5  # a rung starts only with this share of the first attempt's time left
 
 
 class _Attempt:
@@ -166,8 +167,12 @@ def _recover(first: _Attempt, stage: _Stage, output_dir: Path, num_images: int,
     only until one is good); the best attempt by ``_rank``."""
     tried, best = [first], first
     for name, options, hold in _rungs(first, stage, num_images):
-        if stage.deadline.passed():
-            logger.warning("[recover] the map stage's time limit is reached: no further attempt")
+        left = stage.deadline.left()
+        if left is not None and left < MIN_TIME_SHARE * first.seconds:
+            # a mapping that cannot finish would only reach the limit and be worse
+            logger.warning("[recover] %d s left of the map stage's time limit, less than half the "
+                           "first attempt's %.0f s: no further attempt", left, first.seconds)
+            first.stages.data["recovery_stopped"] = "not enough time left for another attempt"
             break
         folder = output_dir / "recovery" / name
         shutil.rmtree(folder, ignore_errors=True)
@@ -179,7 +184,9 @@ def _recover(first: _Attempt, stage: _Stage, output_dir: Path, num_images: int,
             best = a
         if best.report["verdict"]["verdict"] == verdict.GOOD and not every:
             break
-    first.stages.data["recovery"] = {"tried": [_record(a) for a in tried], "kept": best.name}
+    first.stages.data["recovery"] = {"tried": [_record(a) for a in tried], "kept": best.name,
+                                     **({"stopped": first.stages.data.pop("recovery_stopped")}
+                                        if "recovery_stopped" in first.stages.data else {})}
     logger.info("[recover] kept %s (%s)", best.name, best.report["verdict"]["verdict"])
     return best
 

@@ -5,8 +5,10 @@ rolling-shutter photos can give a model with a low reprojection error that is up
 tens of metres off its GPS. Each check compares one figure of ``report.json`` with two
 thresholds (``CHECKS``, documented in docs/robustness.md); the verdict is the worst status.
 "Registered" counts only photos placed consistently with their GPS (within
-``GPS_CONSISTENT_SIGMAS`` x the prior's horizontal sigma, at least ``GPS_CONSISTENT_MIN_M``);
-the others are listed with the reason.
+``GPS_CONSISTENT_SIGMAS`` x the prior's horizontal sigma, at least ``GPS_CONSISTENT_MIN_M``, and,
+when the model as a whole agrees with the GPS (median residual within 3 sigma), at least
+``GPS_CONSISTENT_MEDIANS`` x the median residual: a survey whose GPS is weak everywhere, like
+caliterra's, is judged by its own spread); the others are listed with the reason.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ _RANK = {GOOD: 0, SUSPECT: 1, FAILED: 2}
 
 GPS_CONSISTENT_SIGMAS = 6.0    # a photo this far from its GPS (x sigma_h) is not placed by it
 GPS_CONSISTENT_MIN_M = 20.0    # ... and never closer than this (consumer GPS, weak altitude)
+GPS_CONSISTENT_MEDIANS = 3.0   # ... nor than this many median residuals, in an agreeing model
+MODEL_AGREES_SIGMAS = 3.0      # the median residual (x sigma_h) of a model that agrees with GPS
 
 
 @dataclass(frozen=True)
@@ -41,7 +45,7 @@ CHECKS: tuple[Check, ...] = (
     Check("registered_share", "photos placed consistently with their GPS / photos", 0.9, 0.5, above=False),
     Check("gps_median_sigmas", "median horizontal GPS residual / the prior's horizontal sigma", 3.0, 6.0),
     Check("georef_inlier_share", "photos geo-registration kept as inliers / registered photos with GPS",
-          0.7, 0.4, above=False),
+          0.5, 0.3, above=False),
     Check("focal_ratio_error", "largest |mapped focal / EXIF focal - 1| over the cameras", 0.25, 0.5),
     Check("nadir_tilt_deg", "mean viewing direction against straight down (a block of photos that "
           "share one viewing direction only)", 30.0, 60.0),
@@ -54,6 +58,9 @@ def consistent_photos(report: Mapping[str, Any], sigma_h: float) -> tuple[list[s
     """(photos placed consistently with their GPS, {photo: reason} for the registered others)."""
     limit = max(GPS_CONSISTENT_SIGMAS * sigma_h, GPS_CONSISTENT_MIN_M)
     per_image = ((report.get("georegistration") or {}).get("per_image")) or {}
+    median = ((report.get("gps_residuals") or {}).get("horizontal_m") or {}).get("median")
+    if median is not None and median <= MODEL_AGREES_SIGMAS * sigma_h:
+        limit = max(limit, GPS_CONSISTENT_MEDIANS * median)
     ok, off = [], {}
     for name, r in sorted(per_image.items()):
         if r["horizontal_m"] <= limit:

@@ -18,6 +18,7 @@ the matching stage), a shipped name or a ``.npz`` path.
 from __future__ import annotations
 
 import math
+import threading
 from types import MappingProxyType
 
 import torch
@@ -92,22 +93,26 @@ class SteeredMutualNN(BaseMatcher):
     def _powers(self, d0: torch.Tensor) -> list[torch.Tensor]:
         return [self.steerer.steer(d0, k) for k in range(self.steerer.order)]
 
+    def _mnn(self, a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mutual NN with this thread's reused product buffer (as ``MutualNN``)."""
+        local = self.__dict__.get("_local") or self.__dict__.setdefault("_local", threading.local())
+        workspace = local.__dict__.setdefault("workspace", [])
+        return mutual_nn(a, b, self.conf["ratio"], self.conf["max_distance"], workspace=workspace)
+
     def match(self, data0: Features, data1: Features):
         d0, d1 = data0["descriptors"], data1["descriptors"]
-        ratio, dist = self.conf["ratio"], self.conf["max_distance"]
         mode = self.conf["mode"]
         if mode == "max-sim":
             return (*max_similarity_mnn(self._powers(d0), d1), {})
         if mode == "subset":
             n = self.conf["subset"]
-            counts = [int((mutual_nn(s, d1[:n], ratio, dist)[0] >= 0).sum())
-                      for s in self._powers(d0[:n])]
+            counts = [int((self._mnn(s, d1[:n])[0] >= 0).sum()) for s in self._powers(d0[:n])]
             k = max(range(len(counts)), key=lambda i: (counts[i], -i))
-            m0, s0 = mutual_nn(self.steerer.steer(d0, k), d1, ratio, dist)
+            m0, s0 = self._mnn(self.steerer.steer(d0, k), d1)
             return m0, s0, {"steer_power": k}
         best = None
         for k, s in enumerate(self._powers(d0)):
-            m0, s0 = mutual_nn(s, d1, ratio, dist)
+            m0, s0 = self._mnn(s, d1)
             count = int((m0 >= 0).sum())
             if best is None or count > best[0]:
                 best = (count, k, m0, s0)
