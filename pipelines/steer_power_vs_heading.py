@@ -8,8 +8,8 @@
 
     python pipelines/steer_power_vs_heading.py OUT IMAGES
 
-Prints the agreement of each with the model, overall and for pairs more than 20 degrees from a
-power boundary.
+Pairs that share ground (at least ``MIN_INLIERS`` verified inliers) only. Prints the agreement of
+each with the model, overall and for pairs within 20 degrees of a power.
 """
 
 from __future__ import annotations
@@ -26,12 +26,15 @@ from drkf_sfm.features import h5io
 from drkf_sfm.sfm import exif, georef
 from drkf_sfm.steerers import load
 
+MIN_INLIERS = 100
+
 
 def in_plane_deg(r0: np.ndarray, r1: np.ndarray) -> float:
-    """Counter-clockwise (as displayed) turn of photo 1 against photo 0, both nadir-ish:
-    the angle of (R1 R0^T) about the optical axis, as the DiverseBEV bins measure it."""
+    """Counter-clockwise (as displayed) turn of photo 1's content against photo 0's, both
+    nadir-ish, from (R1 R0^T) about the optical axis; y points down in the image, so a
+    counter-clockwise turn on screen is a negative angle in camera coordinates."""
     m = (r1 @ r0.T)[:2, :2]
-    return float(np.degrees(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1])) % 360)
+    return float(-np.degrees(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1])) % 360)
 
 
 def main() -> int:
@@ -52,6 +55,13 @@ def main() -> int:
     for a, b in zip(names, names[1:] + names[-1:]):
         d = enu[b] - enu[a] if a != b else enu[a] - enu[names[-2]]
         heading[a] = np.degrees(np.arctan2(d[0], d[1]))  # clockwise from north
+    # pairs that share ground: verified by geometry with at least MIN_INLIERS inliers (on a pair
+    # that barely overlaps, every power gives about as many mutual matches: no power is right)
+    with pycolmap.Database.open(str(args.output / "database.db")) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        inliers = {}
+        for pair_id, n in zip(*db.read_two_view_geometry_num_inliers()):
+            inliers[frozenset(int(i) for i in pycolmap.pair_id_to_image_pair(pair_id))] = int(n)
     rows = []
     with h5py.File(args.output / "matches.h5", "r") as f:
         def visit(key, g) -> None:
@@ -60,6 +70,8 @@ def main() -> int:
             a, b = key.split("/", 1)  # hloc's layout: one group per first photo
             ia, ib = rec.find_image_with_name(a), rec.find_image_with_name(b)
             if ia is None or ib is None or not (ia.has_pose and ib.has_pose):
+                return
+            if inliers.get(frozenset((ids[a], ids[b])), 0) < MIN_INLIERS:
                 return
             ra, rb = (im.cam_from_world().rotation.matrix() for im in (ia, ib))
             turn = in_plane_deg(ra, rb)
@@ -77,8 +89,10 @@ def main() -> int:
     clear = off <= 20
     print(f"{len(rows)} pairs, steerer order {order}")
     for label, guess in (("matcher", chosen), ("GPS track", from_gps)):
-        print(f"  {label}: {np.mean(guess == truth):.3f} of pairs at the model's power, "
-              f"{np.mean(guess[clear] == truth[clear]):.3f} of the {clear.sum()} pairs within 20 deg of a power")
+        steps = np.abs((guess - truth + order // 2) % order - order // 2)
+        print(f"  {label}: {np.mean(steps == 0):.3f} of pairs at the model's power, "
+              f"{np.mean(steps <= 1):.3f} within one step; {np.mean(steps[clear] == 0):.3f} of the "
+              f"{clear.sum()} pairs within 20 deg of a power")
     return 0
 
 
