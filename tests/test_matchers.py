@@ -160,7 +160,7 @@ def _synthetic_features(path: Path, n_images: int, n_kp: int, seed: int = 0) -> 
 
 
 def test_plugin_matcher_by_entry_point(plugins, tmp_path, capsys, caplog):
-    assert matchers.available_matchers() == ["mutual-nn", "bogus", "broken", "tiny"]
+    assert matchers.available_matchers() == ["mutual-nn", "mutual-nn-steered", "bogus", "broken", "tiny"]
     assert "plug-in" in confs.conf_names()["tiny"]
     assert matchers.matcher_class("mutual-nn").__name__ == "MutualNN"  # built-in wins
     assert "ignoring plug-in matcher 'mutual-nn'" in caplog.text
