@@ -21,7 +21,7 @@ import torch
 
 from drkf_sfm.atomic import write_json
 from drkf_sfm.features.extractors import available_extractors, get_extractor
-from drkf_sfm.steerers.cli import _photos
+from drkf_sfm.steerers.cli import photo_files
 from drkf_sfm.steerers.fit import METHODS, SHAPES, collect, fit
 from drkf_sfm.steerers.steerer import STEERERS_DIR
 
@@ -40,7 +40,7 @@ def main() -> None:
     p.add_argument("--no-ship", action="store_true")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    photos = [f for s in SURVEYS for f in _photos([Path(s)], args.photos_per_survey)]
+    photos = [f for s in SURVEYS for f in photo_files([Path(s)], args.photos_per_survey)]
     args.output.mkdir(parents=True, exist_ok=True)
     fits_path = args.output / "fits.json"
     fits = json.loads(fits_path.read_text()) if fits_path.is_file() else {}

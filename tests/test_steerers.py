@@ -96,8 +96,7 @@ def test_a_real_photo_and_its_quarter_turns_recover_the_power():
     from drkf_sfm.features.extractors import get_extractor
 
     assert "aliked-n16rot" in shipped()
-    gray = extract.resize_image(read_image(CALITERRA / "IMG_9370.jpg", ), 400)
-    gray = gray if gray.ndim == 2 else gray.mean(2).astype(np.uint8)
+    gray = extract.resize_image(read_image(CALITERRA / "IMG_9370.jpg"), 400)
     ex = get_extractor("aliked-n16rot", max_keypoints=512, device="cpu")
     matcher = SteeredMutualNN({"steerer": "aliked-n16rot"})
     per_quarter = matcher.steerer.order // 4  # powers are steps of 360 / order degrees
@@ -116,7 +115,6 @@ def test_the_turns_are_described_at_the_same_physical_points():
     from drkf_sfm.features.extractors import get_extractor
 
     gray = extract.resize_image(read_image(CALITERRA / "IMG_9370.jpg"), 320)
-    gray = gray if gray.ndim == 2 else gray.mean(2).astype(np.uint8)
     views = describe_turns(get_extractor("sift", max_keypoints=300), gray, 300)
     assert len(views) > 100
     assert min(cosines(views, None)) > 0.8  # SIFT is invariant: unsteered already agrees

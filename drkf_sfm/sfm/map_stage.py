@@ -125,12 +125,15 @@ class _Stage:
         return a
 
 
+def _gps_median(a: _Attempt) -> float | None:
+    return ((a.report.get("gps_residuals") or {}).get("horizontal_m") or {}).get("median")
+
+
 def _rank(a: _Attempt) -> tuple:
     """Smaller is better: verdict, then photos placed consistently, then GPS residual."""
-    v = a.report["verdict"]
-    res = (a.report.get("gps_residuals") or {}).get("horizontal_m") or {}
-    order = {verdict.GOOD: 0, verdict.SUSPECT: 1, verdict.FAILED: 2}
-    return (order[v["verdict"]], -v["registered_consistent"], res.get("median", float("inf")))
+    v, median = a.report["verdict"], _gps_median(a)
+    return (verdict.RANK[v["verdict"]], -v["registered_consistent"],
+            float("inf") if median is None else median)
 
 
 def _rungs(first: _Attempt, stage: _Stage, num_images: int) -> list[tuple[str, dict, bool]]:
@@ -157,7 +160,7 @@ def _record(a: _Attempt) -> dict[str, Any]:
     v = a.report["verdict"]
     return {"attempt": a.name, "verdict": v["verdict"], "placed": v["registered_consistent"],
             "registered": a.report.get("registered", 0),
-            "gps_median_m": ((a.report.get("gps_residuals") or {}).get("horizontal_m") or {}).get("median"),
+            "gps_median_m": _gps_median(a),
             "first_reason": (v["reasons"] or [""])[0], "seconds": round(a.seconds, 1)}
 
 
@@ -165,14 +168,14 @@ def _recover(first: _Attempt, stage: _Stage, output_dir: Path, num_images: int,
              every: bool = False) -> _Attempt:
     """Try the rungs after a first attempt that is not good (``every``: all of them, not
     only until one is good); the best attempt by ``_rank``."""
-    tried, best = [first], first
+    tried, best, stopped = [first], first, None
     for name, options, hold in _rungs(first, stage, num_images):
         left = stage.deadline.left()
         if left is not None and left < MIN_TIME_SHARE * first.seconds:
             # a mapping that cannot finish would only reach the limit and be worse
             logger.warning("[recover] %d s left of the map stage's time limit, less than half the "
                            "first attempt's %.0f s: no further attempt", left, first.seconds)
-            first.stages.data["recovery_stopped"] = "not enough time left for another attempt"
+            stopped = "not enough time left for another attempt"
             break
         folder = output_dir / "recovery" / name
         shutil.rmtree(folder, ignore_errors=True)
@@ -185,8 +188,7 @@ def _recover(first: _Attempt, stage: _Stage, output_dir: Path, num_images: int,
         if best.report["verdict"]["verdict"] == verdict.GOOD and not every:
             break
     first.stages.data["recovery"] = {"tried": [_record(a) for a in tried], "kept": best.name,
-                                     **({"stopped": first.stages.data.pop("recovery_stopped")}
-                                        if "recovery_stopped" in first.stages.data else {})}
+                                     **({"stopped": stopped} if stopped else {})}
     logger.info("[recover] kept %s (%s)", best.name, best.report["verdict"]["verdict"])
     return best
 

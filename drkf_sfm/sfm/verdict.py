@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 GOOD, SUSPECT, FAILED = "good", "suspect", "failed"
-_RANK = {GOOD: 0, SUSPECT: 1, FAILED: 2}
+RANK = {GOOD: 0, SUSPECT: 1, FAILED: 2}  # smaller is better
 
 GPS_CONSISTENT_SIGMAS = 6.0    # a photo this far from its GPS (x sigma_h) is not placed by it
 GPS_CONSISTENT_MIN_M = 20.0    # ... and never closer than this (consumer GPS, weak altitude)
@@ -70,6 +70,17 @@ def consistent_photos(report: Mapping[str, Any], sigma_h: float) -> tuple[list[s
     return ok, off
 
 
+def placed_photos(report: Mapping[str, Any], sigma_h: float) -> int:
+    """Registered photos placed consistently with their GPS; photos without GPS cannot
+    contradict it and count as placed (all registered ones without geo-registration)."""
+    registered = int(report.get("registered") or 0)
+    geo = report.get("georegistration") or {}
+    if not geo.get("registered"):
+        return registered
+    ok, _ = consistent_photos(report, sigma_h)
+    return len(ok) + max(0, registered - len(geo.get("per_image") or {}))
+
+
 def figures(report: Mapping[str, Any], sigma_h: float, nadir_block: bool) -> dict[str, float]:
     """The checked figures of a report (a figure that cannot be measured is left out)."""
     out: dict[str, float] = {}
@@ -78,12 +89,7 @@ def figures(report: Mapping[str, Any], sigma_h: float, nadir_block: bool) -> dic
     geo = report.get("georegistration") or {}
     with_gps = geo.get("per_image") or {}
     if n:
-        if geo.get("registered") and with_gps:
-            ok, _ = consistent_photos(report, sigma_h)
-            # photos without GPS cannot contradict it: they count as placed
-            out["registered_share"] = (len(ok) + max(0, registered - len(with_gps))) / n
-        else:
-            out["registered_share"] = registered / n
+        out["registered_share"] = placed_photos(report, sigma_h) / n
     residuals = report.get("gps_residuals") or {}
     if residuals.get("horizontal_m") and sigma_h > 0:
         out["gps_median_sigmas"] = residuals["horizontal_m"]["median"] / sigma_h
@@ -120,23 +126,15 @@ def decide(report: Mapping[str, Any], sigma_h: float, nadir_block: bool) -> dict
         if status != GOOD:
             reasons.append(f"{c.what}: {values[c.name]:.3g} ({status}: "
                            f"{'above' if c.above else 'below'} {c.failed if status == FAILED else c.suspect:g})")
-        worst = max(worst, status, key=_RANK.__getitem__)
+        worst = max(worst, status, key=RANK.__getitem__)
     limit = report.get("map_time_limit") or {}
     if limit.get("reached"):
         reasons.append(f"mapping stopped at its time limit ({limit['limit_s']:.0f} s): the model "
                        "is what was built by then")
-        worst = max(worst, SUSPECT, key=_RANK.__getitem__)
-    ok, off = consistent_photos(report, sigma_h)
-    geo = report.get("georegistration") or {}
-    placed = len(ok) + max(0, int(report["registered"]) - len(geo.get("per_image") or {})) \
-        if geo.get("registered") else int(report["registered"])
+        worst = max(worst, SUSPECT, key=RANK.__getitem__)
+    _, off = consistent_photos(report, sigma_h)
     return {"verdict": worst, "reasons": reasons, "checks": checks,
-            "registered_consistent": placed, "inconsistent": off}
-
-
-def worse(a: str, b: str) -> bool:
-    """Whether verdict ``a`` is worse than ``b``."""
-    return _RANK[a] > _RANK[b]
+            "registered_consistent": placed_photos(report, sigma_h), "inconsistent": off}
 
 
 def summary_line(v: Mapping[str, Any], images: int) -> str:

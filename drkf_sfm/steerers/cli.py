@@ -9,9 +9,6 @@ from pathlib import Path
 
 from ..errors import UserError
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "fit-steerer", help="fit a steerer (descriptor map for quarter turns) to an extractor",
@@ -36,11 +33,15 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _photos(paths: list[Path], limit: int) -> list[Path]:
+def photo_files(paths: list[Path], limit: int) -> list[Path]:
+    """The photos of ``paths`` (files, or folders read as the pipeline reads them), at most
+    ``limit`` spread evenly over the list."""
+    from ..features.images import list_images
+
     files = []
     for p in paths:
         if p.is_dir():
-            files += sorted(f for f in p.rglob("*") if f.suffix.lower() in IMAGE_SUFFIXES)
+            files += [p / name for name in list_images(p)]
         elif p.is_file():
             files.append(p)
         else:
@@ -57,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from ..features.extractors import get_extractor
     from .fit import collect, fit
 
-    photos = _photos(args.images, args.max_photos)
+    photos = photo_files(args.images, args.max_photos)
     extractor = get_extractor(args.features, max_keypoints=args.points, device=args.device)
     views = collect(extractor, photos, size=args.size, max_points=args.points, order=args.order)
     steerer, report = fit(views, args.features, args.method, args.shape, args.holdout)

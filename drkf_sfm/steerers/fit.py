@@ -79,14 +79,13 @@ def collect(extractor, images: Iterable[Path], size: int = 1024, max_points: int
             progress: bool = True, order: int = 4) -> list[np.ndarray]:
     """``describe_turns`` of every photo (read gray, long side shrunk to ``size``)."""
     from ..features.extract import resize_image
-    from ..features.images import read_image, to_uint8
+    from ..features.images import read_image
 
     out = []
     for path in tqdm(list(images), desc=f"steerer data {extractor.name}", unit="photo",
                      disable=not progress):
-        image = to_uint8(read_image(path))
-        gray = image if image.ndim == 2 else np.ascontiguousarray(image[..., :3].mean(2).astype(np.uint8))
-        out.append(describe_turns(extractor, resize_image(gray, size), max_points, order))
+        # read_image gives uint8 gray, as the extraction stage sees the photo
+        out.append(describe_turns(extractor, resize_image(read_image(path), size), max_points, order))
     return out
 
 

@@ -1,8 +1,8 @@
-"""Steered mutual nearest neighbours: one extraction per photo, matched at every quarter turn.
+"""Steered mutual nearest neighbours: one extraction per photo, matched at every turn.
 
-The descriptors of image 0 are steered (``drkf_sfm.steerers``) to each power k = 0..3, i.e. as
-they would read had image 0 been turned k quarter turns counter-clockwise, and matched against
-image 1. A drone pair shares one in-plane rotation over the whole photo, so one power per pair:
+The descriptors of image 0 are steered (``drkf_sfm.steerers``) to each power k = 0..order-1,
+i.e. as they would read had image 0 been turned k steps of 360 / order degrees
+counter-clockwise, and matched against image 1. A drone pair shares one in-plane rotation over the whole photo, so one power per pair:
 
 - ``max-matches`` (default): mutual NN at every power, keep the power with the most matches;
 - ``subset``: the power is chosen so on the ``subset`` best-scored keypoints of each image, then
