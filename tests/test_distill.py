@@ -112,3 +112,121 @@ def test_peer_distillation_stage_trains(store, tmp_path):
     with torch.no_grad():
         after = tr.losses(0)["dis_desc"].item()
     assert after < before
+
+
+# --- DRKF v3: the upright peer teacher, steered targets, the steered student -----------------
+
+def test_local_rotation_is_counter_clockwise_as_displayed():
+    from drkf_sfm.train.data import random_homography
+    from drkf_sfm.train.distill_data import local_rotation_deg, turn_step
+
+    w, h = 7, 5  # np.rot90 (counter-clockwise as displayed): (x, y) -> (y, w - 1 - x)
+    R90 = np.array([[0, 1, 0], [-1, 0, w - 1], [0, 0, 1]], float)
+    assert local_rotation_deg(R90, np.array([3.0, 2.0])) == pytest.approx(90)
+    pts = torch.tensor([[1.0, 2.0], [6.0, 0.0]])
+    assert np.allclose(warp_points(torch.from_numpy(R90)[None].float(), pts[None])[0],
+                       rot90_points(pts, 1, w, h))
+    rng = np.random.default_rng(0)
+    for angle in (10.0, 100.0, 200.0, 350.0):  # random_homography turns clockwise as displayed
+        H = random_homography(rng, np.array([50.0, 40.0]), 64, 0.8, angle, shear=0.05)
+        assert local_rotation_deg(H, np.array([50.0, 40.0])) == pytest.approx((-angle) % 360, abs=3)
+    assert [turn_step(a, 8) for a in (0, 22, 23, 90, 337, 338)] == [0, 0, 1, 2, 7, 0]
+    assert [turn_step(a, 4) for a in (44, 46, 181, 316)] == [0, 1, 2, 0]
+
+
+def test_steered_targets_are_the_teacher_steered_to_the_view(store):
+    """With a steerer, each view's target descriptors are S_k of the stored ones, k the view's
+    step; the turns come last in the sample, and without a steerer they are 0 and nothing moves."""
+    from drkf_sfm.steerers import Steerer
+    from drkf_sfm.train.distill_data import local_rotation_deg, turn_step
+
+    images, store = store
+    rng = np.random.default_rng(3)
+    mats = [np.eye(128, dtype=np.float32)]
+    for _ in range(3):
+        q, _ = np.linalg.qr(rng.normal(size=(128, 128)))
+        mats.append(q.astype(np.float32))
+    steerer = Steerer(np.stack(mats), "fake")
+    plain = DistillPairs(images, store, crop=96, seed=2, max_targets=400)
+    steered = DistillPairs(images, store, crop=96, seed=2, max_targets=400, steerer=steerer)
+    turns = set()
+    for i in range(8):
+        a, b = plain[i], steered[i]
+        assert len(a) == len(b) == 15 and int(a[13]) == int(a[14]) == 0
+        _, _, H0, H1 = plain.geometry(i)
+        for H, v, turn, d_plain, d_steer in ((H0, a[7], b[13], a[6], b[6]), (H1, a[11], b[14], a[10], b[10])):
+            c = np.linalg.inv(H) @ [47.5, 47.5, 1]
+            assert int(turn) == turn_step(local_rotation_deg(H, c[:2] / c[2]), 4)
+            want = torch.nn.functional.normalize(d_plain[v] @ torch.from_numpy(mats[int(turn)]).T, dim=1)
+            torch.testing.assert_close(d_steer[v], want, atol=1e-4, rtol=0)
+            turns.add(int(turn))
+        torch.testing.assert_close(a[0], b[0])  # same views
+    assert len(turns) >= 3
+
+
+def test_steered_descriptor_loss_is_the_plain_one_at_identity():
+    from drkf_sfm.train.losses import descriptor_loss
+
+    desc = torch.nn.functional.normalize(torch.randn(2, 128, 8, 8), dim=1)
+    out = {"descriptors": desc, "scores": torch.ones(2, 1, 64, 64)}  # a distinct descriptor per cell
+    H = torch.eye(3)[None].expand(2, 3, 3)
+    m = torch.ones(2, 1, 64, 64, dtype=torch.bool)
+    plain = descriptor_loss(out, out, H, m, m)
+    eye = torch.eye(128)[None].expand(2, 128, 128)
+    assert descriptor_loss(out, out, H, m, m, steer=eye).item() == pytest.approx(plain.item(), rel=1e-5)
+    flip = -eye  # a steerer that negates: the true match becomes the worst one
+    assert descriptor_loss(out, out, H, m, m, steer=flip).item() > plain.item() + 1
+
+
+def test_separable_max_pool_is_exact():
+    from drkf_sfm.models.keypoints import max_pool_stride1
+
+    x = torch.rand(2, 1, 37, 41)
+    for k, p in ((3, 1), (5, 2), (8, 4)):
+        assert torch.equal(max_pool_stride1(x, k, p), torch.nn.functional.max_pool2d(x, k, 1, p))
+
+
+def test_upright_peer_teacher_describes_with_the_peer_itself():
+    """turns=1: the peer's own score map; its descriptors are the peer's at those points.
+    turns=4 (MOFA): the score map is the mean of the four turned-back maps."""
+    from drkf_sfm.models.aliked import load_aliked
+    from drkf_sfm.train.teacher import PeerTeacher
+
+    gray = (np.random.default_rng(0).random((64, 96)) * 255).astype(np.uint8)
+    up = PeerTeacher(turns=1).targets(gray, max_keypoints=50)
+    net = load_aliked()
+    img = torch.from_numpy(gray).float().div(255)[None, None].expand(1, 3, 64, 96)
+    with torch.no_grad():
+        fm, sm = net.dense(img)
+        want = net.describe(fm[0], torch.from_numpy(up["keypoints"]))
+    np.testing.assert_allclose(up["scores"], sm[0, 0].numpy(), atol=1e-3)
+    np.testing.assert_allclose(up["descriptors"], want.numpy(), atol=2e-3)
+    mofa = PeerTeacher(turns=4).targets(gray, max_keypoints=50)
+    with torch.no_grad():
+        mean = sum(torch.rot90(net.dense(torch.rot90(img, k, dims=(-2, -1)).contiguous())[1], -k, dims=(-2, -1))
+                   for k in range(4)) / 4
+    np.testing.assert_allclose(mofa["scores"], mean[0, 0].numpy(), atol=1e-3)
+    with pytest.raises(ValueError, match="quarter turns"):
+        PeerTeacher(turns=3)
+
+
+def test_steered_student_stage_trains(store, tmp_path):
+    """A peer stage with a steerer trains, and validation matches over the steerer's powers."""
+    from drkf_sfm.steerers import Steerer
+    from drkf_sfm.train.validate import keypoint_mma
+
+    images, store = store
+    mats = np.stack([np.linalg.matrix_power(np.roll(np.eye(128, dtype=np.float32), 32, 0), k) for k in range(4)])
+    path = Steerer(mats, "fake").save(tmp_path / "perm.npz")
+    cfg = TrainConfig(stage="drkf-peer", output=str(tmp_path / "run"), iterations=4, batch_size=2,
+                      crop=64, threads=1, teacher_targets=str(store.root), desc_head="point",
+                      teacher_steerer=str(path))
+    tr = Trainer(cfg, images=images)
+    for _ in range(4):
+        terms = tr.step()
+    assert np.isfinite(terms["total"]) and terms["dis_desc"] > 0
+    model = tr.model.eval()
+    plain = keypoint_mma(model, images, n_pairs=2, crop=96, max_keypoints=64)
+    steered = keypoint_mma(model, images, n_pairs=2, crop=96, max_keypoints=64,
+                           steerer=Steerer(mats, "fake"))
+    assert 0 <= plain <= 1 and 0 <= steered <= 1

@@ -6,11 +6,18 @@ import torch
 import torch.nn.functional as F
 
 
+def max_pool_stride1(x: torch.Tensor, kernel: int, padding: int) -> torch.Tensor:
+    """``F.max_pool2d(x, kernel, 1, padding)``, exactly, as a row then a column pass: a square
+    window's max is separable, and two 1-D passes cost a fraction of the 2-D one on a CPU."""
+    x = F.max_pool2d(x, (1, kernel), stride=1, padding=(0, padding))
+    return F.max_pool2d(x, (kernel, 1), stride=1, padding=(padding, 0))
+
+
 def simple_nms(scores: torch.Tensor, radius: int) -> torch.Tensor:
     """Keep local maxima of ``scores`` (B, 1, H, W) in a (2r+1)^2 window; others set to 0."""
     if radius <= 0:
         return scores
-    pooled = F.max_pool2d(scores, kernel_size=2 * radius + 1, stride=1, padding=radius)
+    pooled = max_pool_stride1(scores, 2 * radius + 1, radius)
     return torch.where(scores == pooled, scores, torch.zeros_like(scores))
 
 

@@ -4,6 +4,12 @@ The pairs are ``HomographyPairs``' (same geometry, same photometric changes); ea
 gets the teacher's keypoints (and their descriptors) and score map from the stored scale of the
 photo closest to the view's own scale, mapped by the view's homography. So the student learns
 ``student(H(I)) ~ H(teacher(I))`` without running the teacher (``train.teacher``).
+
+With a ``steerer`` (DRKF v3) the teacher is the peer's upright self, and each view's target
+descriptors are steered to the view's own in-plane rotation: ``S_k teacher(I)``, k the steerer
+step nearest to the rotation at the view's centre. That is what the peer itself would describe
+in the turned view (``teacher(rot_k I) ~ S_k teacher(I)``, the steerer's fit), so the student
+learns sharp, rotation-equivariant descriptors that the same steerer matches at any angle.
 """
 
 from __future__ import annotations
@@ -26,14 +32,30 @@ def scale_matrix(s: float) -> np.ndarray:
     return np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1.0]])
 
 
-def local_scale(H: np.ndarray, xy: np.ndarray) -> float:
-    """Square root of the Jacobian determinant of ``H`` at ``xy``: the view's zoom there."""
+def local_jacobian(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """The 2x2 Jacobian of the homography ``H`` at the point ``xy``."""
     x, y = xy
     d = H[2, 0] * x + H[2, 1] * y + H[2, 2]
     u, v = (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / d, (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / d
-    J = np.array([[H[0, 0] - u * H[2, 0], H[0, 1] - u * H[2, 1]],
-                  [H[1, 0] - v * H[2, 0], H[1, 1] - v * H[2, 1]]]) / d
-    return math.sqrt(abs(np.linalg.det(J)))
+    return np.array([[H[0, 0] - u * H[2, 0], H[0, 1] - u * H[2, 1]],
+                     [H[1, 0] - v * H[2, 0], H[1, 1] - v * H[2, 1]]]) / d
+
+
+def local_scale(H: np.ndarray, xy: np.ndarray) -> float:
+    """Square root of the Jacobian determinant of ``H`` at ``xy``: the view's zoom there."""
+    return math.sqrt(abs(np.linalg.det(local_jacobian(H, xy))))
+
+
+def local_rotation_deg(H: np.ndarray, xy: np.ndarray) -> float:
+    """In-plane rotation of ``H`` at ``xy`` in degrees, counter-clockwise as displayed (image y
+    points down; ``np.rot90`` is +90), from the rotation part of the local Jacobian."""
+    J = local_jacobian(H, xy)
+    return math.degrees(math.atan2(J[0, 1] - J[1, 0], J[0, 0] + J[1, 1])) % 360.0
+
+
+def turn_step(angle_deg: float, order: int) -> int:
+    """The steerer step (of ``order`` per turn) nearest to ``angle_deg``."""
+    return int(round(angle_deg / (360.0 / order))) % order
 
 
 class DistillPairs(HomographyPairs):
@@ -41,13 +63,15 @@ class DistillPairs(HomographyPairs):
 
     ``kp`` (K, 2) teacher keypoints in view pixels (strongest first, ``valid`` marks the real
     ones), ``desc`` (K, D) their teacher descriptors, ``score`` (1, crop, crop) the teacher's
-    score map warped into the view (0 outside the photo).
+    score map warped into the view (0 outside the photo); last, each view's steerer step
+    (``turn0``, ``turn1``; always 0 without a steerer).
     """
 
     def __init__(self, images: list[np.ndarray], store: TargetStore, scales=TEACHER_SCALES,
-                 max_targets: int = MAX_TARGETS, **kwargs):
+                 max_targets: int = MAX_TARGETS, steerer=None, **kwargs):
         super().__init__(images, **kwargs)
         self.store, self.scales, self.max_targets = store, tuple(scales), max_targets
+        self.steerer = steerer
         missing = [(i, s) for i, img in enumerate(images) for s in self.scales if not store.has(img, s)]
         if missing:
             raise FileNotFoundError(
@@ -63,7 +87,8 @@ class DistillPairs(HomographyPairs):
 
     def _view_targets(self, i: int, H: np.ndarray, mask: np.ndarray):
         centre = np.linalg.inv(H) @ np.array([(self.crop - 1) / 2, (self.crop - 1) / 2, 1.0])
-        zoom = local_scale(H, centre[:2] / centre[2])
+        centre = centre[:2] / centre[2]
+        zoom = local_scale(H, centre)
         s = min(self.scales, key=lambda c: abs(math.log(c / zoom)))
         t = self._targets(i, s)
         Hl = H @ np.linalg.inv(scale_matrix(s))  # teacher-level pixels -> view pixels
@@ -79,8 +104,14 @@ class DistillPairs(HomographyPairs):
         desc = np.zeros((self.max_targets, t["descriptors"].shape[1]), np.float32)
         valid = np.zeros(self.max_targets, bool)
         kp_out[:k], desc[:k], valid[:k] = q[keep], t["descriptors"][keep], True
+        turn = 0
+        if self.steerer is not None:
+            turn = turn_step(local_rotation_deg(H, centre), self.steerer.order)
+            if turn:
+                steered = desc[:k] @ self.steerer.matrices[turn].T
+                desc[:k] = steered / np.linalg.norm(steered, axis=1, keepdims=True).clip(1e-8)
         score = cv2.warpPerspective(t["scores"].astype(np.float32), Hl, (c, c), flags=cv2.INTER_LINEAR)
-        return kp_out, desc, valid, score * mask
+        return kp_out, desc, valid, score * mask, turn
 
     def __getitem__(self, index: int):
         rng, i, H0, H1 = self.geometry(index)
@@ -94,6 +125,7 @@ class DistillPairs(HomographyPairs):
         t = torch.from_numpy
         out = [t(views[0])[None], t(views[1])[None], t(H01 / H01[2, 2]).float(),
                t(masks[0])[None], t(masks[1])[None]]
-        for kp, desc, valid, score in targets:
+        for kp, desc, valid, score, _ in targets:
             out += [t(kp), t(desc), t(valid), t(score)[None]]
+        out += [torch.tensor(targets[0][4]), torch.tensor(targets[1][4])]
         return tuple(out)

@@ -63,6 +63,9 @@ class TrainConfig:
     teacher: str = ""  # weights of the trained base model ("mofa" stages)
     teacher_targets: str = ""  # folder of stored peer-teacher targets ("peer" stages)
     teacher_scales: list = field(default_factory=lambda: list(TEACHER_SCALES))
+    # a steerer (name or .npz) of the peer: its targets are steered to each view's rotation and
+    # the student learns to be steered by it (DRKF v3); empty: a rotation-invariant student (v2)
+    teacher_steerer: str = ""
     # zoom of view 0 relative to the photo, and of view 1 relative to view 0 (data.HomographyPairs)
     base_scale: list = field(default_factory=lambda: [0.4, 1.0])
     scale_range: list = field(default_factory=lambda: [0.6, 1.5])
@@ -110,9 +113,14 @@ class Trainer:
         if self.distilled == "peer":
             if not cfg.teacher_targets:
                 raise ValueError(f"stage {cfg.stage} needs --teacher-targets (pipelines/teacher_targets.py)")
+            self.steerer = None
+            if cfg.teacher_steerer:
+                from ..steerers import resolve
+                self.steerer = resolve(cfg.teacher_steerer)
+                self._steer = torch.from_numpy(self.steerer.matrices).to(self.device)
             self.data = DistillPairs(images, TargetStore(Path(cfg.teacher_targets)), cfg.teacher_scales,
                                      crop=cfg.crop, seed=cfg.seed, base_scale=tuple(cfg.base_scale),
-                                     scale_range=tuple(cfg.scale_range))
+                                     scale_range=tuple(cfg.scale_range), steerer=self.steerer)
         else:
             self.data = HomographyPairs(images, crop=cfg.crop, seed=cfg.seed, base_scale=tuple(cfg.base_scale),
                                         scale_range=tuple(cfg.scale_range))
@@ -175,14 +183,20 @@ class Trainer:
         terms["total"] = sum(terms.values())
         return terms
 
-    def _peer_losses(self, img0, img1, H, m0, m1, kp0, desc0, valid0, ts0, kp1, desc1, valid1, ts1):
+    def _peer_losses(self, img0, img1, H, m0, m1, kp0, desc0, valid0, ts0, kp1, desc1, valid1, ts1,
+                     turn0, turn1):
         """L_ori (InfoNCE, repeatability, localisation; detector taught the teacher's keypoints)
         + lambda2 * L_dis against the stored peer teacher (descriptors at its keypoints, local
-        score softmax)."""
+        score softmax). With a steerer, InfoNCE compares view 0 steered by the views' relative
+        step with view 1."""
         cfg = self.cfg
         # one pass per view: each output's ``describe`` then covers exactly its own batch
         out0, out1 = self.model.dense(img0), self.model.dense(img1)
-        terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=cfg.desc_loss, detach_scores=True)}
+        steer = None
+        if self.steerer is not None:
+            steer = self._steer[(turn1 - turn0) % self.steerer.order]
+        terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=cfg.desc_loss, detach_scores=True,
+                                         steer=steer)}
         terms["rep"] = cfg.w_rep * repeatability_loss(out0, out1, H, m0, m1)  # no peakiness: the teacher sets the peaks
         hw = img0.shape[-2:]
         terms["det"] = cfg.w_det * 0.5 * (detector_bce(out0, keypoint_map(kp0, valid0, hw), m0)
@@ -248,8 +262,23 @@ def plot_losses(log_path: Path, png_path: Path) -> None:
     fig.tight_layout(); fig.savefig(png_path, dpi=110); plt.close(fig)
 
 
-def train(cfg: TrainConfig, images=None, progress: bool = True) -> Path:
-    """Run (or resume) one stage; writes checkpoint.pt, log.csv, losses.png, model.pt (deployed)."""
+def deployed(trainer: Trainer, step: int | None = None) -> torch.nn.Module:
+    """The trainer's model as it ships (RKF layers folded), on the CPU, in eval mode; its
+    ``meta`` says the stage, config and step."""
+    import copy
+
+    model = copy.deepcopy(trainer.model).eval()
+    model = model.deploy() if hasattr(model, "deploy") else model
+    model.meta = {"stage": trainer.cfg.stage, "iterations": trainer.cfg.iterations,
+                  "step": trainer.step_idx if step is None else step, "config": asdict(trainer.cfg)}
+    return model.cpu()
+
+
+def train(cfg: TrainConfig, images=None, progress: bool = True, on_checkpoint=None) -> Path:
+    """Run (or resume) one stage; writes checkpoint.pt, log.csv, losses.png, model.pt (deployed).
+
+    ``on_checkpoint(model, step)``, if given, is called with the deployed model after every
+    checkpoint (the recipes validate and ship from there, so a long run ships as it goes)."""
     out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
@@ -280,6 +309,8 @@ def train(cfg: TrainConfig, images=None, progress: bool = True) -> Path:
                 f.flush()
                 _save_checkpoint(trainer, ckpt)
                 plot_losses(log, out / "losses.png")
+                if on_checkpoint is not None:
+                    on_checkpoint(deployed(trainer), trainer.step_idx)
     finally:
         bar.close()
         if fields is not None:

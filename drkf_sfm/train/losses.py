@@ -32,7 +32,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from ..models.keypoints import refine_subpixel, simple_nms
+from ..models.keypoints import max_pool_stride1, refine_subpixel, simple_nms
 
 CELL = 8
 LOC_MAX_PX = 2.0  # farther than this the peak in the other view is another point: no pull
@@ -82,20 +82,24 @@ def correspondences(H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor, g
 def descriptor_loss(out0: dict, out1: dict, H: torch.Tensor, mask0: torch.Tensor, mask1: torch.Tensor,
                     kind: str = "infonce", temperature: float = 0.05, margin: float = 1.0,
                     safe_radius: float = 12.0, score_weighting: bool = True,
-                    detach_scores: bool = False) -> torch.Tensor:
+                    detach_scores: bool = False, steer: torch.Tensor | None = None) -> torch.Tensor:
     """Score-weighted ranking loss over ground-truth correspondences (see module docstring).
 
     ``detach_scores`` keeps the weighting but stops its gradient into the detector: with an
     explicit detector target, D2-Net's weighting gradient (raise scores wherever matching is
-    easy) fights that target and measurably undid it in our runs.
+    easy) fights that target and measurably undid it in our runs. ``steer`` (B, D, D): view 0's
+    descriptors are steered by these matrices first (a steerable student: equivariance, not
+    invariance, between the views).
     """
     d0 = out0["descriptors"]
     image_hw = out0["scores"].shape[-2:]
     p0, p1, valid = correspondences(H, mask0, mask1, d0.shape[-2:], image_hw)
     f0_all = d0.flatten(2)  # (B, D, N): one correspondence per 8x8 cell
+    if steer is not None:
+        f0_all = F.normalize(torch.bmm(steer, f0_all), dim=1)
     f1_all = _describe(out1, p1)
     s0 = F.max_pool2d(out0["scores"], CELL).flatten(2)[:, 0]  # best score in each cell
-    s1 = _sample(F.max_pool2d(out1["scores"], CELL, stride=1, padding=CELL // 2)[..., :image_hw[0], :image_hw[1]],
+    s1 = _sample(max_pool_stride1(out1["scores"], CELL, CELL // 2)[..., :image_hw[0], :image_hw[1]],
                  p1, image_hw)[:, 0]
     losses = []
     for i in range(H.shape[0]):

@@ -15,7 +15,8 @@ import torch
 from .loop import TrainConfig, train
 
 
-def run_stage(name: str, stage: str, root: Path, common: dict, images, **over) -> Path:
+def run_stage(name: str, stage: str, root: Path, common: dict, images, on_checkpoint=None,
+              **over) -> Path:
     """Train run ``root/name`` (stage ``stage``) to completion; returns its ``model.pt``.
 
     A run made with other settings is not resumed (nor reused): it is set aside (never
@@ -39,7 +40,7 @@ def run_stage(name: str, stage: str, root: Path, common: dict, images, **over) -
             print(f"[{name}] already trained: {done}")
             return done
     t = time.time()
-    path = train(cfg, images=images)
+    path = train(cfg, images=images, on_checkpoint=on_checkpoint)
     print(f"[{name}] trained in {time.time() - t:.0f} s -> {path}")
     return path
 
