@@ -8,6 +8,11 @@ the map stage's time. Resumes: finished surveys and reconstructions are reused::
 
     python pipelines/bench_hard_surveys.py --output outputs/hard_surveys
     python pipelines/bench_hard_surveys.py --output outputs/hard_surveys --only rolling-shutter
+    python pipelines/bench_hard_surveys.py --output outputs/hard_surveys --peer   # + pycolmap SIFT
+
+``--peer`` also runs pycolmap's own SIFT pipeline (exhaustive matching, incremental mapping;
+``pipelines/bench_sfm.py``'s peer) on each survey, so each row states our map stage's time (all
+its retries and recovery rungs) against that whole pipeline's, measured in the same run.
 
 Writes ``OUT/summary.json`` and ``OUT/summary.md``.
 """
@@ -64,21 +69,34 @@ def run_one(name: str, out: Path, features: str, matcher: str) -> dict:
             "map_s": (report.get("timings_s") or {}).get("map"), "wall_s": round(wall, 1)}
 
 
+def run_peer(name: str, out: Path) -> dict:
+    """pycolmap SIFT's whole pipeline on the survey: its wall time and photos registered."""
+    from drkf_sfm.bench.sfm_compare.compare import BenchOptions, run
+
+    summary = run(out / name / "survey" / "images", out / name / "colmap-sift",
+                  BenchOptions(skip_ours=True, peer_matching="exhaustive", device="cpu"))
+    row = summary["pipelines"][0]
+    return {"peer_wall_s": row.get("wall_s"), "peer_registered": row.get("registered")}
+
+
 def _f(value, spec: str, suffix: str = "", scale: float = 1.0) -> str:
     return "" if value is None else f"{value * scale:{spec}}{suffix}"
 
 
 def markdown(rows: list[dict]) -> str:
     head = ("| survey | features | registered | placed (GPS) | position error, median | "
-            "of flying height | reproj. px | verdict | map s |\n"
-            "|---|---|---|---|---|---|---|---|---|\n")
+            "of flying height | reproj. px | verdict | map s | pycolmap SIFT s (registered) | map / pycolmap |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|\n")
     body = ""
     for r in rows:
         verdict = f"{r['verdict']}" + (f": {r['first_reason']}" if r["first_reason"] else "")
         body += (f"| {r['survey']} | {r.get('features', 'drkf')} | {r['registered']}/{r['photos']} | "
                  f"{r['placed_consistently']} | {_f(r['position_median_m'], '.2f', ' m')} | "
                  f"{_f(r['position_median_rel_altitude'], '.2f', ' %', 100)} | "
-                 f"{_f(r['reprojection_error_px'], '.2f')} | {verdict} | {_f(r['map_s'], '.0f')} |\n")
+                 f"{_f(r['reprojection_error_px'], '.2f')} | {verdict} | {_f(r['map_s'], '.0f')} | "
+                 f"{_f(r.get('peer_wall_s'), '.0f')}"
+                 + (f" ({r['peer_registered']}/{r['photos']})" if r.get("peer_registered") is not None else "")
+                 + f" | {_f(r.get('map_over_peer'), '.2f', 'x')} |\n")
     return head + body
 
 
@@ -88,6 +106,7 @@ def main() -> int:
     p.add_argument("--only", default=None, help="comma-separated survey names")
     p.add_argument("--features", default="drkf")
     p.add_argument("--matcher", default="mutual-nn")
+    p.add_argument("--peer", action="store_true", help="also run pycolmap's SIFT pipeline on each survey")
     args = p.parse_args()
     names = args.only.split(",") if args.only else list(SURVEYS)
     summary_path = args.output / "summary.json"
@@ -96,6 +115,10 @@ def main() -> int:
     for name in names:
         row = run_one(name, args.output, args.features, args.matcher)
         row["features"] = args.features
+        if args.peer:
+            row.update(run_peer(name, args.output))
+            if row["map_s"] and row["peer_wall_s"]:
+                row["map_over_peer"] = round(row["map_s"] / row["peer_wall_s"], 3)
         rows[(name, args.features)] = row
         print(json.dumps(row), flush=True)
         ordered = [rows[k] for k in sorted(rows, key=lambda k: (list(SURVEYS).index(k[0]), k[1]))]
