@@ -44,14 +44,21 @@ SURVEYS: dict[str, dict] = {
     "gps-noise-drift": {"gps_noise": (4.0, 8.0), "gps_altitude_drift": 30.0},
     "wrong-gps": {"wrong_gps": 3},
     "yaw-roll": {"yaw_jitter": 12.0, "tilt_jitter": 4.0},
+    # everything at once: crop rows, low overlap, rolling shutter, yaw and roll, poor GPS
+    "all-at-once": {"texture": "rows", "overlap": 0.55, "sidelap": 0.45, "rolling_shutter": 0.06,
+                    "speed": 15.0, "yaw_jitter": 12.0, "tilt_jitter": 4.0, "gps_noise": (4.0, 8.0),
+                    "gps_altitude_drift": 30.0, "wrong_gps": 2},
 }
 
 
-def run_one(name: str, out: Path, features: str, matcher: str) -> dict:
+def run_one(name: str, out: Path, features: str, matcher: str, rerun: bool = False) -> dict:
     folder = out / name
     conf = SimConf(**{**BASE, **SURVEYS[name]})
     simulate(conf, folder / "survey", progress=False)
     recon = folder / f"recon-{features}-{matcher}"
+    if rerun and recon.exists():
+        import shutil
+        shutil.rmtree(recon)
     t0 = time.perf_counter()
     rec = reconstruct.run(folder / "survey" / "images", recon, features=features, matcher=matcher,
                           device="cpu", num_neighbors=NEIGHBOURS)
@@ -69,12 +76,12 @@ def run_one(name: str, out: Path, features: str, matcher: str) -> dict:
             "map_s": (report.get("timings_s") or {}).get("map"), "wall_s": round(wall, 1)}
 
 
-def run_peer(name: str, out: Path) -> dict:
+def run_peer(name: str, out: Path, rerun: bool = False) -> dict:
     """pycolmap SIFT's whole pipeline on the survey: its wall time and photos registered."""
     from drkf_sfm.bench.sfm_compare.compare import BenchOptions, run
 
     summary = run(out / name / "survey" / "images", out / name / "colmap-sift",
-                  BenchOptions(skip_ours=True, peer_matching="exhaustive", device="cpu"))
+                  BenchOptions(skip_ours=True, peer_matching="exhaustive", device="cpu", overwrite=rerun))
     row = summary["pipelines"][0]
     return {"peer_wall_s": row.get("wall_s"), "peer_registered": row.get("registered")}
 
@@ -107,16 +114,18 @@ def main() -> int:
     p.add_argument("--features", default="drkf")
     p.add_argument("--matcher", default="mutual-nn")
     p.add_argument("--peer", action="store_true", help="also run pycolmap's SIFT pipeline on each survey")
+    p.add_argument("--rerun", action="store_true",
+                   help="reconstruct again from scratch (timings measured in this invocation)")
     args = p.parse_args()
     names = args.only.split(",") if args.only else list(SURVEYS)
     summary_path = args.output / "summary.json"
     old = json.loads(summary_path.read_text()) if summary_path.is_file() else {"rows": []}
     rows = {(r["survey"], r.get("features", "drkf")): r for r in old["rows"]}
     for name in names:
-        row = run_one(name, args.output, args.features, args.matcher)
+        row = run_one(name, args.output, args.features, args.matcher, args.rerun)
         row["features"] = args.features
         if args.peer:
-            row.update(run_peer(name, args.output))
+            row.update(run_peer(name, args.output, args.rerun))
             if row["map_s"] and row["peer_wall_s"]:
                 row["map_over_peer"] = round(row["map_s"] / row["peer_wall_s"], 3)
         rows[(name, args.features)] = row
