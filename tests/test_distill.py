@@ -230,3 +230,26 @@ def test_steered_student_stage_trains(store, tmp_path):
     steered = keypoint_mma(model, images, n_pairs=2, crop=96, max_keypoints=64,
                            steerer=Steerer(mats, "fake"))
     assert 0 <= plain <= 1 and 0 <= steered <= 1
+
+
+def test_on_checkpoint_gets_the_deployed_model_and_resume_continues(store, tmp_path):
+    """The recipes' hook sees the folded (plain-conv) model at every checkpoint; the run's
+    final model.pt is the same network."""
+    from drkf_sfm.models import RKFConv2d, load_model
+    from drkf_sfm.train.loop import train
+
+    images, store = store
+    seen = []
+    cfg = TrainConfig(stage="drkf-peer", output=str(tmp_path / "run"), iterations=4, batch_size=1,
+                      crop=64, threads=1, teacher_targets=str(store.root), desc_head="point",
+                      checkpoint_every=2)
+    path = train(cfg, images=images, progress=False,
+                 on_checkpoint=lambda m, step: seen.append((step, m)))
+    assert [s for s, _ in seen] == [2, 4]
+    last = seen[-1][1]
+    assert last.cfg.variant == "base" and not any(isinstance(m, RKFConv2d) for m in last.modules())
+    assert last.meta["step"] == 4
+    shipped = load_model(str(path))
+    x = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(shipped.dense(x)["scores"], last.dense(x)["scores"])

@@ -315,9 +315,8 @@ def train(cfg: TrainConfig, images=None, progress: bool = True, on_checkpoint=No
         bar.close()
         if fields is not None:
             f.close()
-    model = trainer.model.eval()
-    deployed = model.deploy() if hasattr(model, "deploy") else model
+    trainer.model.eval()
     meta = {"stage": cfg.stage, "iterations": cfg.iterations, "config": asdict(cfg),
             "device": str(trainer.device), "threads": cfg.threads,
             "train_seconds_this_run": round(time.time() - t_start, 1)}
-    return save_model(deployed.cpu(), out / "model.pt", meta)
+    return save_model(deployed(trainer), out / "model.pt", meta)
