@@ -92,3 +92,43 @@ def test_gaps_in_the_points_are_filled_not_stretched(run, tmp_path):
     assert area == pytest.approx(full_s.valid.sum() * full_s.cell ** 2, rel=0.25)
     assert z.min() >= kept.min() - 0.5 and z.max() <= kept.max() + 0.5
     assert (half_s.z[~half_s.valid] == dsm.NODATA).all()
+
+
+class _Image:
+    def __init__(self, name: str, pose: pycolmap.Rigid3d):
+        self.name, self.camera_id, self.has_pose, self._pose = name, 1, True, pose
+
+    def cam_from_world(self) -> pycolmap.Rigid3d:
+        return self._pose
+
+    def projection_center(self) -> np.ndarray:
+        return self._pose.inverse().translation
+
+
+def _camera_looking_down(tilt_deg: float, height: float = 100.0) -> pycolmap.Rigid3d:
+    """A camera at (0, 0, height) looking down, turned ``tilt_deg`` towards +y."""
+    down = np.diag([1.0, -1.0, -1.0])  # camera x east, y south, z down: nadir
+    t = np.radians(tilt_deg)
+    tilt = np.array([[1, 0, 0], [0, np.cos(t), -np.sin(t)], [0, np.sin(t), np.cos(t)]])
+    R = tilt @ down  # cam_from_world
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ np.array([0.0, 0.0, height]))
+
+
+def test_footprints_reach_no_farther_than_max_reach_heights():
+    """A nadir photo's footprint is its corners on the ground; an oblique photo's far corners
+    (they would reach kilometres towards the horizon) stop at MAX_REACH heights."""
+    from types import SimpleNamespace
+
+    cam = pycolmap.Camera.create_from_model_name(1, "PINHOLE", 500.0, 640, 480)
+    images = {1: _Image("nadir.jpg", _camera_looking_down(0.0)),
+              2: _Image("oblique.jpg", _camera_looking_down(55.0)),
+              3: _Image("sky.jpg", _camera_looking_down(100.0))}
+    rec = SimpleNamespace(images=images, cameras={1: cam})
+    frame = SimpleNamespace(enu_to_map=lambda xyz: xyz)
+    prints = dsm.footprints(SimpleNamespace(rec=rec, frame=frame), ground_z=0.0)
+    assert set(prints) == {"nadir.jpg", "oblique.jpg"}  # the sky view is left out
+    nadir = prints["nadir.jpg"]
+    np.testing.assert_allclose(np.abs(nadir), [[64.0, 48.0]] * 4, atol=1e-6)  # 320/500 * 100 m
+    reach = np.linalg.norm(prints["oblique.jpg"], axis=1)
+    assert reach.max() == pytest.approx(dsm.MAX_REACH * 100.0)
+    assert reach.min() < dsm.MAX_REACH * 100.0  # the near corners are the photo's own

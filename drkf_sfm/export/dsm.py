@@ -2,7 +2,9 @@
 
 OpenDroneMap's ``--fast-orthophoto`` shows that a sparse reconstruction is enough for a useful
 orthophoto; this is its surface. The grid covers the photos' footprints (their corners cast on
-the ground) and nothing beyond them. Its cell is about twice the mean spacing of the points
+the ground, no farther from the point below the camera than ``MAX_REACH`` times its height:
+an oblique photo's far corners reach towards the horizon, where the ground is seen too coarsely
+to map) and nothing beyond them. Its cell is about twice the mean spacing of the points
 (at least 4 ground pixels of the photos). Each cell with points takes the median height of the
 well-measured ones (seen in 3 photos or more, reprojection error at most 2 px); cells that
 stand out of their neighbourhood by more than 3 robust sigmas (and 1 m) are outliers; gaps
@@ -31,6 +33,11 @@ MAX_ERROR_PX = 2.0
 SMOOTH_CELLS = 1.5       # Gaussian sigma of the final smoothing, in cells
 OUTLIER_SIGMAS = 3.0
 OUTLIER_MIN_M = 1.0
+# How far from the point below it a photo's footprint reaches, in heights above the ground:
+# 1.5 is 56 degrees from nadir, beyond the corners of a 100-degree (diagonal) nadir lens. An
+# oblique photo of lewis (about 30 degrees from nadir) cast its far corners kilometres away
+# and made a 61,000-tile orthophoto before this limit.
+MAX_REACH = 1.5
 
 
 @dataclass
@@ -72,7 +79,8 @@ class Surface:
 
 def footprints(survey: Survey, ground_z: float) -> dict[str, np.ndarray]:
     """Each registered photo's corners cast on the plane ``z = ground_z`` (ENU), as (4, 2) map
-    x, y; a photo whose corner ray misses the ground (a view above the horizon) is left out."""
+    x, y, each drawn in to ``MAX_REACH`` heights from the point below the camera; a photo
+    whose corner ray misses the ground (a view above the horizon) is left out."""
     out = {}
     rec = survey.rec
     for im in rec.images.values():
@@ -91,6 +99,10 @@ def footprints(survey: Survey, ground_z: float) -> dict[str, np.ndarray]:
             continue
         t = (ground_z - c[2]) / world[:, 2]
         ground = c + t[:, None] * world
+        reach = np.linalg.norm(ground[:, :2] - c[:2], axis=1)
+        limit = MAX_REACH * max(c[2] - ground_z, 0.0)
+        shrink = np.minimum(1.0, limit / np.maximum(reach, 1e-9))
+        ground[:, :2] = c[:2] + (ground[:, :2] - c[:2]) * shrink[:, None]
         out[im.name] = survey.frame.enu_to_map(ground)[:, :2]
     return out
 
