@@ -35,3 +35,18 @@ class XFeat(Extractor):
         out = self.model.detectAndCompute(image, top_k=self.max_keypoints)[0]
         return finalize(out["keypoints"].cpu().numpy(), out["scores"].cpu().numpy(),
                         out["descriptors"].cpu().numpy(), self.max_keypoints)
+
+    @torch.inference_mode()
+    def describe(self, gray: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+        """XFeat's own descriptors at given pixel positions: its dense 1/8 map, sampled and
+        normalised exactly as ``detectAndCompute`` samples it at its keypoints."""
+        import torch.nn.functional as F
+
+        m = self.model
+        x, rh, rw = m.preprocess_tensor(torch.from_numpy(np.ascontiguousarray(gray)).float()[None, None])
+        _, _, h, w = x.shape
+        dense, _, _ = m.net(x.to(m.dev))
+        xy = torch.from_numpy(np.asarray(keypoints, np.float32)).to(m.dev)
+        xy = xy / torch.tensor([rw, rh], device=m.dev, dtype=xy.dtype)  # to the network's pixels
+        feats = m.interpolator(F.normalize(dense, dim=1), xy[None], H=h, W=w)[0]
+        return F.normalize(feats, dim=-1).cpu().numpy()
