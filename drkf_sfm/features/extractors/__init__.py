@@ -39,6 +39,8 @@ __all__ = ["Extractor", "ExtractorUnavailable", "ModelExtractor", "DRKFExtractor
 _BUILTIN = (
     ("drkf", DRKFExtractor, {"weights": "drkf"}, "DRKF network, shipped weights 'drkf' (default)"),
     ("drkf-v1", DRKFExtractor, {"weights": "drkf-v1"}, "the first DRKF weights, trained from scratch"),
+    ("drkf-v3", DRKFExtractor, {"weights": "drkf-v3"},
+     "DRKF v3, the steerable student (match it with mutual-nn-steered-subset)"),
     ("drkf-mofa", DRKFExtractor, {"weights": "base", "mofa": 4},
      "MOFA (4 x 90 deg average) over the shipped 'base' network"),
     ("base", DRKFExtractor, {"weights": "base"}, "plain network, shipped weights 'base'"),
