@@ -48,15 +48,27 @@ PATCH = 96
 MIN_RESPONSE = 0.15
 
 
+def load_truth(survey_dir: Path) -> tuple[dict, SimConf, Scene]:
+    """The simulated survey's ``truth.json``, its conf and its scene (terrain and texture)."""
+    truth = json.loads((survey_dir / "truth.json").read_text())
+    conf = SimConf(**{k: tuple(v) if isinstance(v, list) else v for k, v in truth["conf"].items()})
+    return truth, conf, Scene(conf)
+
+
+def truth_axes(frame, truth_frame) -> np.ndarray:
+    """The truth's ENU axes (columns) in the model's frame: the two origins differ, and so do
+    their ENU frames, by a small rotation."""
+    zero = frame.lla_to_enu(truth_frame.enu_to_lla(np.zeros((3, 3))))
+    return (frame.lla_to_enu(truth_frame.enu_to_lla(np.eye(3) * 100.0)) - zero).T / 100.0
+
+
 def score(out: Path, survey_dir: Path) -> dict:
     """The DSM's and the orthophoto's errors of the reconstruction in ``out`` against the truth
     of the simulated survey in ``survey_dir``."""
     import rasterio
     from drkf_sfm.export.crs import Frame
 
-    truth = json.loads((survey_dir / "truth.json").read_text())
-    conf = SimConf(**{k: tuple(v) if isinstance(v, list) else v for k, v in truth["conf"].items()})
-    scene = Scene(conf)
+    truth, conf, scene = load_truth(survey_dir)
     report = json.loads((out / "report.json").read_text())
     origin = report["georegistration"]["origin"]
     frame = Frame.for_origin((origin["lat"], origin["lon"], origin["alt"]))
@@ -120,9 +132,7 @@ def pose_errors(out: Path, truth: dict, frame, truth_frame) -> dict:
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
-    # the truth's ENU axes in the model's frame (the two origins differ by a small rotation)
-    zero = frame.lla_to_enu(truth_frame.enu_to_lla(np.zeros((3, 3))))
-    axes = (frame.lla_to_enu(truth_frame.enu_to_lla(np.eye(3) * 100.0)) - zero).T / 100.0
+    axes = truth_axes(frame, truth_frame)
     by_name = {t["name"]: t for t in truth["images"]}
     rot, centre = [], []
     for im in rec.images.values():
@@ -159,13 +169,10 @@ def truth_model(src: Path, survey_dir: Path) -> Path:
     if dst.exists():
         shutil.rmtree(dst)
     shutil.copytree(src, dst, ignore=shutil.ignore_patterns("orthophoto.tif", "dsm.tif"))
-    truth = json.loads((survey_dir / "truth.json").read_text())
-    conf = SimConf(**{k: tuple(v) if isinstance(v, list) else v for k, v in truth["conf"].items()})
-    scene = Scene(conf)
+    truth, conf, scene = load_truth(survey_dir)
     o = json.loads((dst / "report.json").read_text())["georegistration"]["origin"]
     frame, truth_frame = Frame.for_origin((o["lat"], o["lon"], o["alt"])), Frame.for_origin(tuple(conf.origin))
-    zero = frame.lla_to_enu(truth_frame.enu_to_lla(np.zeros((3, 3))))
-    axes = (frame.lla_to_enu(truth_frame.enu_to_lla(np.eye(3) * 100.0)) - zero).T / 100.0
+    axes = truth_axes(frame, truth_frame)
     rec = pycolmap.Reconstruction(str(dst / "sparse" / "0"))
     cam = truth["camera"]
     for c in rec.cameras.values():

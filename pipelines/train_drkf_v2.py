@@ -24,12 +24,10 @@ import shutil
 import sys
 from pathlib import Path
 
-import torch
 
 from drkf_sfm.models import WEIGHTS_DIR, load_model
-from drkf_sfm.train.data import default_train_dirs, load_images
-from drkf_sfm.train.recipe import hardware, model_meta, run_stage, update_card
-from drkf_sfm.train.teacher import TEACHER_PEER, TEACHER_SCALES, TargetStore, compute_targets
+from drkf_sfm.train.recipe import hardware, model_meta, prepare, run_stage, update_card
+from drkf_sfm.train.teacher import TEACHER_PEER, TEACHER_SCALES
 from drkf_sfm.train.validate import describe, held_out_metrics
 
 RECIPES = {
@@ -67,17 +65,8 @@ def main() -> None:
     args = p.parse_args()
     recipe = dict(RECIPES[args.recipe])
     recipe["threads"] = args.threads or recipe["threads"]
-    torch.set_num_threads(recipe["threads"])
-    dirs = default_train_dirs()
-    train_images, val_images = load_images(dirs, split="train"), load_images(dirs, split="val")
-    print(f"{len(train_images)} training photos, {len(val_images)} held out, from {[str(d) for d in dirs]}")
-
-    store = TargetStore(args.output / "teacher")
     scales = recipe["teacher_scales"]
-    missing = [(i, s) for s in scales for i, g in enumerate(train_images) if not store.has(g, s)]
-    if missing:
-        print(f"teacher: {len(missing)} target files to make (MOFA over {TEACHER_PEER})")
-        compute_targets(train_images, store, scales, device=args.device)
+    train_images, val_images, dirs, store = prepare(args.output, recipe["threads"], scales, args.device)
 
     common = {k: recipe[k] for k in ("batch_size", "crop", "threads", "teacher_scales",
                                      "base_scale", "scale_range")}

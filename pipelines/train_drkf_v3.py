@@ -30,9 +30,9 @@ import torch
 
 from drkf_sfm.models import WEIGHTS_DIR, load_model, save_model
 from drkf_sfm.steerers import STEERERS_DIR, resolve
-from drkf_sfm.train.data import default_train_dirs, load_images
-from drkf_sfm.train.recipe import hardware, run_stage, update_card
-from drkf_sfm.train.teacher import TEACHER_PEER, TargetStore, compute_targets
+from drkf_sfm.train.data import default_train_dirs
+from drkf_sfm.train.recipe import hardware, prepare, run_stage, update_card
+from drkf_sfm.train.teacher import TEACHER_PEER
 from drkf_sfm.train.validate import describe, held_out_metrics
 
 NAME = "drkf-v3"
@@ -135,15 +135,8 @@ def main() -> None:
     recipe = dict(RECIPES[args.recipe])
     recipe["threads"] = args.threads or recipe["threads"]
     recipe["iterations"] = args.iterations or recipe["iterations"]
-    torch.set_num_threads(recipe["threads"])
-    dirs = default_train_dirs()
-    train_images, val_images = load_images(dirs, split="train"), load_images(dirs, split="val")
-    print(f"{len(train_images)} training photos, {len(val_images)} held out, from {[str(d) for d in dirs]}")
-
-    store = TargetStore(args.output / "teacher")
-    scales = recipe["teacher_scales"]
-    if any(not store.has(g, s) for s in scales for g in train_images):
-        compute_targets(train_images, store, scales, device=args.device, turns=1)
+    train_images, val_images, _, store = prepare(args.output, recipe["threads"],
+                                                 recipe["teacher_scales"], args.device, turns=1)
 
     common = {k: recipe[k] for k in ("batch_size", "crop", "threads", "teacher_scales",
                                      "base_scale", "scale_range", "iterations")}

@@ -267,8 +267,9 @@ def deployed(trainer: Trainer, step: int | None = None) -> torch.nn.Module:
     ``meta`` says the stage, config and step."""
     import copy
 
-    model = copy.deepcopy(trainer.model).eval()
-    model = model.deploy() if hasattr(model, "deploy") else model
+    # deploy() works on a copy already; the training model keeps its mode and layers
+    model = trainer.model.deploy() if hasattr(trainer.model, "deploy") else copy.deepcopy(trainer.model)
+    model.eval()
     model.meta = {"stage": trainer.cfg.stage, "iterations": trainer.cfg.iterations,
                   "step": trainer.step_idx if step is None else step, "config": asdict(trainer.cfg)}
     return model.cpu()

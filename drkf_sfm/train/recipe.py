@@ -12,7 +12,26 @@ from typing import Any
 
 import torch
 
+from .data import default_train_dirs, load_images
 from .loop import TrainConfig, train
+from .teacher import TargetStore, compute_targets
+
+
+def prepare(output: Path, threads: int, scales, device: str = "cpu", turns: int = 4):
+    """What the peer-teacher recipes start from: torch threads set, the training and held-out
+    photos of the default folders, and the teacher's targets at ``scales`` in
+    ``output/teacher``, the missing ones made (``turns`` 4: MOFA, v2; 1: upright, v3).
+    Returns (train photos, held-out photos, folders, target store)."""
+    torch.set_num_threads(threads)
+    dirs = default_train_dirs()
+    train_images, val_images = load_images(dirs, split="train"), load_images(dirs, split="val")
+    print(f"{len(train_images)} training photos, {len(val_images)} held out, from {[str(d) for d in dirs]}")
+    store = TargetStore(Path(output) / "teacher")
+    missing = sum(not store.has(g, s) for s in scales for g in train_images)
+    if missing:
+        print(f"teacher: {missing} target files to make ({'MOFA over' if turns > 1 else 'upright'} the peer)")
+        compute_targets(train_images, store, scales, device=device, turns=turns)
+    return train_images, val_images, dirs, store
 
 
 def run_stage(name: str, stage: str, root: Path, common: dict, images, on_checkpoint=None,
