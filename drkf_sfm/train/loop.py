@@ -262,7 +262,7 @@ def plot_losses(log_path: Path, png_path: Path) -> None:
     fig.tight_layout(); fig.savefig(png_path, dpi=110); plt.close(fig)
 
 
-def deployed(trainer: Trainer, step: int | None = None) -> torch.nn.Module:
+def deployed(trainer: Trainer) -> torch.nn.Module:
     """The trainer's model as it ships (RKF layers folded), on the CPU, in eval mode; its
     ``meta`` says the stage, config and step."""
     import copy
@@ -271,7 +271,7 @@ def deployed(trainer: Trainer, step: int | None = None) -> torch.nn.Module:
     model = trainer.model.deploy() if hasattr(trainer.model, "deploy") else copy.deepcopy(trainer.model)
     model.eval()
     model.meta = {"stage": trainer.cfg.stage, "iterations": trainer.cfg.iterations,
-                  "step": trainer.step_idx if step is None else step, "config": asdict(trainer.cfg)}
+                  "step": trainer.step_idx, "config": asdict(trainer.cfg)}
     return model.cpu()
 
 
