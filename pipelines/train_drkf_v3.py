@@ -14,6 +14,10 @@
    to ``runs/v3/drkf-v3/curve.csv`` and ``curve.png``; whenever the rotated MMA@3 beats the
    shipped ``drkf-v3`` weights, they are shipped (weights, steerer and model card), so an
    interrupted run loses only the time since its last ship. Re-run the same command to resume.
+4. ``--from-shipped``: when the run folder is lost (or to go on past the recipe's end), continue
+   from the shipped ``drkf-v3`` weights instead of v2: a warm restart (a new cosine schedule of
+   ``--iterations`` more steps from ``--lr``) in ``runs/v3/drkf-v3-from-<step>``, its steps
+   counted on from the shipped step in the curve and the model card.
 """
 
 from __future__ import annotations
@@ -49,21 +53,22 @@ ROOT = Path(__file__).resolve().parents[1]
 def shipped_score() -> float:
     """Held-out rotated MMA@3 of the shipped drkf-v3 (-1 when none ships)."""
     try:
-        card = json.loads((WEIGHTS_DIR / "MODEL_CARD.json").read_text())
-        return float(card["weights"][NAME]["validation"]["kp_mma3_rotated"])
-    except (OSError, KeyError, ValueError):
+        return float(shipped_entry()["validation"]["kp_mma3_rotated"])
+    except (KeyError, ValueError):
         return -1.0
 
 
 class Shipper:
     """The ``on_checkpoint`` of the run: validate, log the learning curve, ship when better."""
 
-    def __init__(self, run_dir: Path, val_images, recipe: dict, args: argparse.Namespace, ship: bool):
+    def __init__(self, run_dir: Path, val_images, recipe: dict, args: argparse.Namespace, ship: bool,
+                 start: int = 0, init: str = "drkf (v2)"):
         self.run_dir, self.val, self.recipe, self.ship = run_dir, val_images, recipe, ship
-        self.args = args
+        self.args, self.start, self.init = args, start, init
         self.steerer = resolve(STEERER)
 
     def __call__(self, model, step: int) -> None:
+        step += self.start  # a continued run counts on from the weights it started from
         torch.set_num_threads(self.recipe["threads"])
         metrics = held_out_metrics(model, self.val, steerer=self.steerer)
         print(f"[{NAME}] step {step}: held-out keypoint {describe(metrics)}", flush=True)
@@ -87,7 +92,7 @@ class Shipper:
                                         "(pipelines/train_drkf_v3.py)")
         (STEERERS_DIR / f"{NAME}.json").write_text(json.dumps(card, indent=2) + "\n")
         cfg = {k: v for k, v in model.meta["config"].items() if k not in ("images", "output")}
-        cfg.update(teacher_targets="runs/v3/teacher", init="drkf (v2)")
+        cfg.update(teacher_targets="runs/v3/teacher", init=self.init)
         entry = {"recipe": f"train_drkf_v3.py --recipe {self.args.recipe}", "recipe_settings": self.recipe,
                  "command": " ".join(["python", "pipelines/train_drkf_v3.py", *sys.argv[1:]]),
                  "data": [os.path.relpath(d, ROOT) for d in default_train_dirs()],
@@ -103,6 +108,38 @@ class Shipper:
                  "steerer": f"steerers/{NAME}.npz (the {STEERER} steerer)", "config": cfg}
         update_card(WEIGHTS_DIR / "MODEL_CARD.json", {NAME: entry})
         print(f"[{NAME}] shipped step {step} (rotated MMA@3 {metrics['kp_mma3_rotated']:.3f})", flush=True)
+
+
+def shipped_entry() -> dict:
+    """The shipped drkf-v3's model card entry ({} when none ships)."""
+    try:
+        return json.loads((WEIGHTS_DIR / "MODEL_CARD.json").read_text())["weights"][NAME]
+    except (OSError, KeyError, ValueError):
+        return {}
+
+
+def continue_from_shipped(output: Path, iterations: int) -> tuple[str, Path, int, str]:
+    """The continued run: its folder name, a frozen copy of the weights it starts from (shipping
+    overwrites the package's file during the run), their step, and the card's ``init`` label.
+    An unfinished continued run is resumed, even after it has shipped; a finished one is
+    continued in turn from what ships now."""
+    record = output / "continued.json"
+    if record.is_file():
+        last = json.loads(record.read_text())
+        ckpt = output / last["run"] / "checkpoint.pt"
+        step = torch.load(ckpt, weights_only=False)["step"] if ckpt.is_file() else 0
+        if step < iterations:
+            return last["run"], Path(last["init"]), int(last["start"]), last["label"]
+    entry = shipped_entry()
+    if not entry or not (WEIGHTS_DIR / f"{NAME}.pt").is_file():
+        sys.exit(f"--from-shipped: no {NAME} weights ship in {WEIGHTS_DIR}; train without it first")
+    start = int(entry["step"])
+    run, init = f"{NAME}-from-{start}", output / f"{NAME}-step{start}.pt"
+    output.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(WEIGHTS_DIR / f"{NAME}.pt", init)
+    last = {"run": run, "init": str(init), "start": start, "label": f"{NAME} step {start} (continued)"}
+    record.write_text(json.dumps(last, indent=2) + "\n")
+    return run, init, start, last["label"]
 
 
 def plot_curve(csv_path: Path, png_path: Path) -> None:
@@ -131,6 +168,9 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, help="CPU threads (default: the recipe's)")
     p.add_argument("--no-ship", dest="ship", action="store_false", help="validate, but never ship")
+    p.add_argument("--from-shipped", action="store_true",
+                   help="continue from the shipped drkf-v3 weights (a warm restart of --iterations more steps)")
+    p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3; 5e-4 with --from-shipped)")
     args = p.parse_args()
     recipe = dict(RECIPES[args.recipe])
     recipe["threads"] = args.threads or recipe["threads"]
@@ -141,10 +181,14 @@ def main() -> None:
     common = {k: recipe[k] for k in ("batch_size", "crop", "threads", "teacher_scales",
                                      "base_scale", "scale_range", "iterations")}
     common["device"] = args.device
+    init, start, label, run = WEIGHTS_DIR / "drkf.pt", 0, "drkf (v2)", NAME
+    if args.from_shipped:
+        run, init, start, label = continue_from_shipped(args.output, recipe["iterations"])
+    lr = args.lr or (5e-4 if args.from_shipped else 1e-3)
     student = {"teacher_targets": str(store.root), "teacher_steerer": STEERER, "desc_head": "point",
-               "w_loc": 1.0, "fusion": "learned", "lr": 1e-3, "init": str(WEIGHTS_DIR / "drkf.pt")}
-    shipper = Shipper(args.output / NAME, val_images, recipe, args, args.ship)
-    weights = run_stage(NAME, "drkf-peer", args.output, common, train_images,
+               "w_loc": 1.0, "fusion": "learned", "lr": lr, "init": str(init)}
+    shipper = Shipper(args.output / run, val_images, recipe, args, args.ship, start=start, init=label)
+    weights = run_stage(run, "drkf-peer", args.output, common, train_images,
                         on_checkpoint=shipper, **student)
     final = held_out_metrics(load_model(str(weights)), val_images, steerer=shipper.steerer)
     print(f"{NAME} final held-out keypoint {describe(final)} (shipped: rotated MMA@3 {shipped_score():.3f})")

@@ -1,5 +1,7 @@
 """Training recipe: smoke run, exact resume, distillation loss, data ground truth."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -173,3 +175,35 @@ def test_validation_metric_takes_several_thresholds():
     assert both == (keypoint_mma(model, imgs, threshold=1.0, **kw),
                     keypoint_mma(model, imgs, threshold=8.0, **kw))
     assert 0.0 <= both[0] <= both[1] <= 1.0
+
+
+def test_v3_continues_from_the_shipped_weights_and_resumes_that_run(tmp_path, monkeypatch):
+    """--from-shipped starts from a frozen copy of what ships, counts on from its step, resumes
+    its own unfinished run after it has shipped, and starts anew once that run is finished."""
+    from conftest import load_pipeline
+
+    v3 = load_pipeline("train_drkf_v3")
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    monkeypatch.setattr(v3, "WEIGHTS_DIR", weights)
+
+    def ship(step: int, payload: bytes) -> None:
+        (weights / "drkf-v3.pt").write_bytes(payload)
+        card = {"weights": {"drkf-v3": {"step": step, "validation": {"kp_mma3_rotated": 0.5}}}}
+        (weights / "MODEL_CARD.json").write_text(json.dumps(card))
+
+    runs = tmp_path / "runs"
+    with pytest.raises(SystemExit):  # nothing ships yet
+        v3.continue_from_shipped(runs, iterations=100)
+    ship(1500, b"step 1500")
+    run, init, start, label = v3.continue_from_shipped(runs, iterations=100)
+    assert (run, start) == ("drkf-v3-from-1500", 1500) and "1500" in label
+    assert init.read_bytes() == b"step 1500"
+    ship(1550, b"step 1550")  # the continued run shipped part-way, then was interrupted
+    (runs / run).mkdir()
+    torch.save({"step": 50}, runs / run / "checkpoint.pt")
+    again = v3.continue_from_shipped(runs, iterations=100)
+    assert again[:3] == (run, init, 1500) and init.read_bytes() == b"step 1500"
+    torch.save({"step": 100}, runs / run / "checkpoint.pt")  # finished: continue from what ships now
+    run2, init2, start2, _ = v3.continue_from_shipped(runs, iterations=100)
+    assert (run2, start2) == ("drkf-v3-from-1550", 1550) and init2.read_bytes() == b"step 1550"
