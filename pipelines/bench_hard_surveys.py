@@ -48,7 +48,16 @@ SURVEYS: dict[str, dict] = {
     "all-at-once": {"texture": "rows", "overlap": 0.55, "sidelap": 0.45, "rolling_shutter": 0.06,
                     "speed": 15.0, "yaw_jitter": 12.0, "tilt_jitter": 4.0, "gps_noise": (4.0, 8.0),
                     "gps_altitude_drift": 30.0, "wrong_gps": 2},
+    # surveys meant to break the mapping, so the verdict is tried where a model is wrong or missing
+    "snow": {"texture": "snow"},
+    "strips-apart": {"overlap": 0.6, "sidelap": 0.0},
+    "all-at-once-worse": {"texture": "rows", "overlap": 0.45, "sidelap": 0.3, "rolling_shutter": 0.1,
+                          "speed": 20.0, "yaw_jitter": 20.0, "tilt_jitter": 6.0, "gps_noise": (8.0, 15.0),
+                          "gps_altitude_drift": 60.0, "wrong_gps": 5},
 }
+# a verdict is honest unless it says good about a model whose median camera error exceeds this
+# many times the GPS prior's horizontal sigma (the verdict issue's gate)
+HONEST_SIGMAS = 3.0
 
 
 def run_one(name: str, out: Path, features: str, matcher: str, rerun: bool = False) -> dict:
@@ -66,7 +75,10 @@ def run_one(name: str, out: Path, features: str, matcher: str, rerun: bool = Fal
     report = json.loads((recon / "report.json").read_text())
     err = pose_errors(recon / "sparse" / "0", folder / "survey" / "truth.json") if rec else {}
     v = report.get("verdict") or {}
-    return {"survey": name, "changes": SURVEYS[name], "photos": conf.photos,
+    sigma_h = reconstruct.ReconstructConf().gps_std[0]
+    median = (err.get("position_m") or {}).get("median")
+    honest = v.get("verdict") != "good" or (median is not None and median <= HONEST_SIGMAS * sigma_h)
+    return {"survey": name, "honest": honest, "changes": SURVEYS[name], "photos": conf.photos,
             "registered": report.get("registered", 0),
             "placed_consistently": v.get("registered_consistent"),
             "position_median_m": (err.get("position_m") or {}).get("median"),
@@ -92,15 +104,16 @@ def _f(value, spec: str, suffix: str = "", scale: float = 1.0) -> str:
 
 def markdown(rows: list[dict]) -> str:
     head = ("| survey | features | registered | placed (GPS) | position error, median | "
-            "of flying height | reproj. px | verdict | map s | pycolmap SIFT s (registered) | map / pycolmap |\n"
-            "|---|---|---|---|---|---|---|---|---|---|---|\n")
+            "of flying height | reproj. px | verdict | honest | map s | pycolmap SIFT s (registered) | "
+            "map / pycolmap |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     body = ""
     for r in rows:
         verdict = f"{r['verdict']}" + (f": {r['first_reason']}" if r["first_reason"] else "")
         body += (f"| {r['survey']} | {r.get('features', 'drkf')} | {r['registered']}/{r['photos']} | "
                  f"{r['placed_consistently']} | {_f(r['position_median_m'], '.2f', ' m')} | "
                  f"{_f(r['position_median_rel_altitude'], '.2f', ' %', 100)} | "
-                 f"{_f(r['reprojection_error_px'], '.2f')} | {verdict} | {_f(r['map_s'], '.0f')} | "
+                 f"{_f(r['reprojection_error_px'], '.2f')} | {verdict} | "
+                 f"{'' if r.get('honest') is None else 'yes' if r['honest'] else '**no**'} | {_f(r['map_s'], '.0f')} | "
                  f"{_f(r.get('peer_wall_s'), '.0f')}"
                  + (f" ({r['peer_registered']}/{r['photos']})" if r.get("peer_registered") is not None else "")
                  + f" | {_f(r.get('map_over_peer'), '.2f', 'x')} |\n")
@@ -118,6 +131,9 @@ def main() -> int:
                    help="reconstruct again from scratch (timings measured in this invocation)")
     args = p.parse_args()
     names = args.only.split(",") if args.only else list(SURVEYS)
+    unknown = [n for n in names if n not in SURVEYS]
+    if unknown:
+        p.error(f"unknown survey {', '.join(unknown)}; choose from {', '.join(SURVEYS)}")
     summary_path = args.output / "summary.json"
     old = json.loads(summary_path.read_text()) if summary_path.is_file() else {"rows": []}
     rows = {(r["survey"], r.get("features", "drkf")): r for r in old["rows"]}

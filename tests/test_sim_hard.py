@@ -1,5 +1,5 @@
 """What breaks real surveys, simulated with ground truth: rolling shutter, a wide distorted
-lens, crop rows, GPS altitude drift and GPS glitches."""
+lens, crop rows, snow, GPS altitude drift and GPS glitches."""
 
 from __future__ import annotations
 
@@ -59,6 +59,22 @@ def test_crop_rows_repeat_at_their_period():
     profile -= profile.mean()
     corr = [np.dot(profile[:-lag], profile[lag:]) / (len(profile) - lag) for lag in range(4, 40)]
     assert 4 + int(np.argmax(corr)) in (15, 16, 17)
+
+
+def test_snow_has_less_contrast_than_the_cameras_noise():
+    """A snow photo varies less between neighbouring pixels than the rendered sensor noise
+    (std 2 grey levels) makes it, so nothing on the ground repeats from photo to photo."""
+    snow = Scene(SimConf(photos=4, seed=1, **{**SMALL, "texture": "snow"}))
+    field = Scene(SimConf(photos=4, seed=1, **SMALL))
+    assert snow.texture_source == ["snow"]
+
+    def detail(img: np.ndarray) -> float:  # std of the difference of horizontal neighbours
+        g = img.astype(np.float32).mean(2)
+        return float(np.std(g[:, 1:] - g[:, :-1]))
+
+    noise_only = 2.0 * np.sqrt(2.0)  # the difference of two pixels' noise (std 2, all channels alike)
+    assert detail(snow.render(0)) < 1.1 * noise_only
+    assert detail(field.render(0)) > 2 * detail(snow.render(0))
 
 
 def test_a_lens_that_folds_back_is_refused():

@@ -98,3 +98,34 @@ def test_default_trials_keep_the_verified_pairs_and_inliers(matched_db, caliterr
     assert set(new) == set(old) and len(old) >= 10
     assert sum(new.values()) >= 0.97 * sum(old.values())
     assert all(new[p] >= 0.85 * old[p] for p in old)
+
+
+def _lattice_pair(rng: np.random.Generator, n: int = 1500):
+    """Keypoints on a JPEG-like 8 px lattice of a 640 x 480 photo, as a learned detector gives
+    on featureless ground, and a camera for both photos."""
+    grid = np.stack(np.meshgrid(np.arange(4.5, 640, 8), np.arange(4.5, 480, 8)), -1).reshape(-1, 2)
+    p1 = grid[rng.choice(len(grid), n, replace=False)].astype(np.float64)
+    p2 = grid[rng.choice(len(grid), n, replace=False)].astype(np.float64)
+    camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.SIMPLE_RADIAL, 520.0, 640, 480)
+    return camera, p1, p2
+
+
+def test_matches_no_better_than_chance_are_not_verified():
+    rng = np.random.default_rng(3)
+    camera, p1, p2 = _lattice_pair(rng)
+    tvg = database.two_view_options(0)
+    noise = np.c_[np.arange(len(p1)), rng.permutation(len(p2))].astype(np.uint32)
+    plain = pycolmap.estimate_two_view_geometry(camera, p1, camera, p2, noise, tvg)
+    assert len(plain.inlier_matches) >= tvg.min_num_inliers  # RANSAC alone keeps it: the bug
+    geom, tested = database.estimate_pair(camera, p1, camera, p2, noise, tvg, seed=1)
+    assert tested and geom == "chance"
+    # The same keypoints with a real motion (a shift of the ground) for 10 % of the matches
+    # among the noise: weak, tested, and kept.
+    true = rng.choice(len(p1), len(p1) // 10, replace=False)
+    p2[noise[true, 1]] = p1[true] + [37.0, -21.0] + rng.normal(0, 0.5, (len(true), 2))
+    geom, tested = database.estimate_pair(camera, p1, camera, p2, noise, tvg, seed=1)
+    assert tested and not isinstance(geom, str) and len(geom.inlier_matches) >= len(true)
+    # A strong pair is not tested at all.
+    p2[noise[:, 1]] = p1 + [37.0, -21.0] + rng.normal(0, 0.5, p1.shape)
+    geom, tested = database.estimate_pair(camera, p1, camera, p2, noise, tvg, seed=1)
+    assert not tested and len(geom.inlier_matches) >= 0.9 * len(p1)

@@ -252,6 +252,48 @@ VERIFY_OPTIONS = MappingProxyType({"max_num_trials": 5000, "min_inlier_ratio": 0
                                    "confidence": 0.999, "dyn_num_trials_multiplier": 1.0})
 
 
+# A pair whose inliers are no more than chance gives: learned detectors always return their
+# keypoints, so on featureless ground (snow, water) they sit on the JPEG block grid and their
+# mutual-NN matches are noise, yet an F fitted to 1,200 such matches keeps 70-90 "inliers" at
+# 4 px (the lattice lines up with epipolar lines), well above min_num_inliers, and the mapper
+# then spends its whole time limit trying them as initial pairs. So a pair with few inliers
+# for its matches is verified again with its matches shuffled (the same keypoints, the
+# correspondence destroyed, a seeded permutation) and kept only with CHANCE_MARGIN times the
+# inliers the shuffled matches get (an a-contrario test, as AC-RANSAC's; docs/robustness.md).
+CHANCE_TEST_BELOW = 0.2    # inliers / matches under which a pair is tested against chance
+CHANCE_MARGIN = 1.5        # ... and kept only with this many times the shuffled matches' inliers
+CHANCE_TRIALS = 1000       # RANSAC trials of the shuffled estimate
+
+
+def chance_inliers(camera1, points1: np.ndarray, camera2, points2: np.ndarray, matches: np.ndarray,
+                   tvg: pycolmap.TwoViewGeometryOptions, seed: int) -> int:
+    """Inliers that ``matches`` would have with their correspondence shuffled: the number that
+    chance alone gives these keypoints (seeded, so repeatable)."""
+    rng = np.random.default_rng(seed)
+    shuffled = np.array(matches, np.uint32)
+    shuffled[:, 1] = rng.choice(len(points2), len(matches), replace=len(points2) < len(matches))
+    null = pycolmap.TwoViewGeometryOptions(tvg.todict())
+    null.ransac.max_num_trials = min(CHANCE_TRIALS, tvg.ransac.max_num_trials)
+    geom = pycolmap.estimate_two_view_geometry(camera1, points1, camera2, points2, shuffled, null)
+    return len(geom.inlier_matches)
+
+
+def estimate_pair(camera1, points1: np.ndarray, camera2, points2: np.ndarray, matches: np.ndarray,
+                  tvg: pycolmap.TwoViewGeometryOptions, seed: int = 0):
+    """One pair's two-view geometry: (the geometry, or None with fewer matches than
+    ``min_num_inliers``, or ``"chance"`` when its inliers are no more than chance gives; whether
+    it was tested against chance)."""
+    if len(matches) < tvg.min_num_inliers:
+        return None, False
+    m = np.ascontiguousarray(matches, np.uint32)
+    geom = pycolmap.estimate_two_view_geometry(camera1, points1, camera2, points2, m, tvg)
+    k = len(geom.inlier_matches)
+    if not tvg.min_num_inliers <= k < CHANCE_TEST_BELOW * len(m):
+        return geom, False
+    chance = chance_inliers(camera1, points1, camera2, points2, m, tvg, seed)
+    return ("chance" if k < CHANCE_MARGIN * chance else geom), True
+
+
 def two_view_options(random_seed: int = 0, **ransac: float) -> pycolmap.TwoViewGeometryOptions:
     """pycolmap's two-view options with ``VERIFY_OPTIONS`` updated by ``ransac`` (RANSACOptions
     fields, e.g. ``max_num_trials=5000``)."""
@@ -284,21 +326,23 @@ def verify(database_path: str | Path, num_threads: int | None = None, random_see
 
     def estimate(job):
         i1, i2, m = job
-        if len(m) < tvg.min_num_inliers:
-            return None
-        return pycolmap.estimate_two_view_geometry(
-            cameras[images[i1].camera_id], points[i1], cameras[images[i2].camera_id],
-            points[i2], np.ascontiguousarray(m, np.uint32), tvg)
+        return estimate_pair(cameras[images[i1].camera_id], points[i1], cameras[images[i2].camera_id],
+                             points[i2], m, tvg, seed=random_seed + pycolmap.image_pair_to_pair_id(i1, i2))
 
-    verified = inliers = 0
+    verified = inliers = chance = tested = 0
     with pycolmap.Database.open(str(database_path)) as db, pycolmap.DatabaseTransaction(db), \
             ThreadPoolExecutor(threads) as pool:
         results = pool.map(estimate, jobs)  # in order: the database is written in pair order
         try:
-            for (i1, i2, m), geom in tqdm(zip(jobs, results), total=len(jobs), desc="verify",
-                                          unit="pair", disable=not progress or not jobs):
-                # As COLMAP's verifier: too few matches or inliers make a degenerate pair.
-                if geom is None or len(geom.inlier_matches) < tvg.min_num_inliers:
+            for (i1, i2, m), (geom, was_tested) in tqdm(zip(jobs, results), total=len(jobs),
+                                                        desc="verify", unit="pair",
+                                                        disable=not progress or not jobs):
+                # As COLMAP's verifier: too few matches or inliers make a degenerate pair;
+                # so do no more inliers than chance gives
+                chance += isinstance(geom, str)
+                tested += was_tested
+                if (geom is None or isinstance(geom, str)
+                        or len(geom.inlier_matches) < tvg.min_num_inliers):
                     geom = pycolmap.TwoViewGeometry()
                     geom.config = pycolmap.TwoViewGeometryConfiguration.DEGENERATE
                 else:
@@ -308,6 +352,9 @@ def verify(database_path: str | Path, num_threads: int | None = None, random_see
         except BaseException:  # Ctrl-C: drop the queued pairs, let the running ones end
             pool.shutdown(wait=False, cancel_futures=True)
             raise
-    logger.info("Verification: %d of %d pairs verified, %d inlier matches (%d threads)",
-                verified, len(jobs), inliers, threads)
+    logger.info("Verification: %d of %d pairs verified, %d inlier matches, %d weak pair(s) tested "
+                "against chance (%d threads)", verified, len(jobs), inliers, tested, threads)
+    if chance:
+        logger.warning("Verification: %d pair(s) left out: no more inliers than their matches "
+                       "shuffled (featureless ground?)", chance)
     return verified, inliers

@@ -51,9 +51,10 @@ def register(subparsers) -> None:
                    help="horizontal field of view, degrees (default %(default)s)")
     p.add_argument("--relief", type=float, default=None,
                    help="terrain relief, m (default 6%% of the altitude)")
-    p.add_argument("--texture", default=None, metavar="IMAGE|FOLDER|procedural|rows",
-                   help="photos to texture the ground with, 'procedural', or 'rows' (repetitive "
-                        "crop rows) (default: the shared seneca and lewis surveys, else procedural)")
+    p.add_argument("--texture", default=None, metavar="IMAGE|FOLDER|procedural|rows|snow",
+                   help="photos to texture the ground with, 'procedural', 'rows' (repetitive crop "
+                        "rows) or 'snow' (near featureless) (default: the shared seneca and lewis "
+                        "surveys, else procedural)")
     p.add_argument("--rolling-shutter", type=float, default=d.rolling_shutter, metavar="SECONDS",
                    help="sensor readout time, top row first (default 0: global shutter)")
     p.add_argument("--speed", type=float, default=d.speed,

@@ -165,6 +165,23 @@ def crop_row_tiles(rng: np.random.Generator, count: int, period_px: int = 16) ->
     return tiles
 
 
+def snow_tiles(rng: np.random.Generator, count: int) -> list[np.ndarray]:
+    """Tiles of fresh snow (BGR uint8): one cold white with a drift of shading below a grey
+    level, less contrast than a camera's own noise, so nothing repeats from photo to photo;
+    the ground that real surveys fail on."""
+    tiles = []
+    for _ in range(count):
+        drift = rng.normal(0, 0.6, (TILE // 32, TILE // 32, 1))
+        drift = cv2.resize(drift, (TILE, TILE), interpolation=cv2.INTER_CUBIC)[..., None]
+        img = np.array([244.0, 241.0, 238.0]) + drift
+        tiles.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
+    return tiles
+
+
+# named textures that need no photos: name -> tile maker
+NAMED_TEXTURES = {"procedural": procedural_tiles, "rows": crop_row_tiles, "snow": snow_tiles}
+
+
 def photo_tiles(paths: Sequence[Path], rng: np.random.Generator, count: int) -> list[np.ndarray]:
     """``count`` random TILE x TILE crops (BGR) from photos read at 1/4 or 1/8 size."""
     paths = sorted(Path(p) for p in paths)

@@ -26,7 +26,7 @@ from ..grid import interp_matrix
 from ..sfm import georef
 from . import exif_writer
 from .flight import Camera, Plan, lawnmower
-from .ground import GroundTexture, Terrain, crop_row_tiles, photo_tiles, procedural_tiles
+from .ground import NAMED_TEXTURES, GroundTexture, Terrain, photo_tiles
 from .truth import TRUTH_FILE, Truth
 
 logger = logging.getLogger(__name__)
@@ -57,7 +57,7 @@ class SimConf:
     camera: str = "pinhole"         # pinhole | opencv
     hfov: float = 64.0              # horizontal field of view, degrees
     relief: float | None = None     # terrain relief (m); default 6 % of the altitude
-    texture: str | None = None      # image, folder or "procedural"; default: shared surveys
+    texture: str | None = None      # image, folder, or a name of NAMED_TEXTURES; default: shared surveys
     gps_noise: tuple[float, float] = (1.0, 2.0)  # EXIF GPS error std (m): horizontal, vertical
     # What breaks real surveys (docs/robustness.md, "Hard surveys"):
     rolling_shutter: float = 0.0    # sensor readout time (s), top row first; 0: global shutter
@@ -103,9 +103,9 @@ def find_shared_surveys() -> list[Path]:
 
 
 def texture_sources(texture: str | None) -> list[Path]:
-    """The photos to cut texture tiles from ([] = procedural texture: ``"procedural"``, or
+    """The photos to cut texture tiles from ([] = a named texture (``NAMED_TEXTURES``), or
     no shared surveys on this machine)."""
-    if texture in ("procedural", "rows"):
+    if texture in NAMED_TEXTURES:
         return []
     if texture is None:
         folders = find_shared_surveys()
@@ -141,12 +141,13 @@ class Scene:
         self.terrain = Terrain.random(rng, relief, scale_m=1.5 * conf.altitude)
         sources = texture_sources(conf.texture)
         tex_rng = np.random.default_rng([conf.seed, 1])
-        if conf.texture == "rows":
-            tiles = crop_row_tiles(tex_rng, 64)
+        named = conf.texture if conf.texture in NAMED_TEXTURES else "procedural"
+        if sources:
+            tiles = photo_tiles(sources, tex_rng, TILES)
+            self.texture_source = [str(p) for p in sources[:3]] + (["..."] if len(sources) > 3 else [])
         else:
-            tiles = photo_tiles(sources, tex_rng, TILES) if sources else procedural_tiles(tex_rng, 64)
-        self.texture_source = [str(p) for p in sources[:3]] + (["..."] if len(sources) > 3 else []) \
-            if sources else [conf.texture if conf.texture == "rows" else "procedural"]
+            tiles = NAMED_TEXTURES[named](tex_rng, 64)
+            self.texture_source = [named]
         # a texel slightly finer than a photo pixel: no visible magnification blur
         self.texture = GroundTexture(tiles, cell_m=0.8 * 256 * gsd, seed=conf.seed)
         self.plan: Plan = lawnmower(
