@@ -83,3 +83,22 @@ def test_a_lens_that_folds_back_is_refused():
     SimConf(photos=4, camera="opencv", k1=-0.08, hfov=84).check()
     with pytest.raises(UserError):
         SimConf(photos=4, k1=-0.1).check()  # k1 needs the OPENCV lens
+
+
+def test_a_snow_survey_fails_fast_with_its_reason(tmp_path, capsys):
+    """Featureless ground: the learned keypoints match noise, RANSAC alone verifies chance
+    geometries, and the mapper used to try them until its time limit. The pairs are told from
+    chance instead, so the run ends `failed` (no model: exit status 1) with each photo's
+    reason, at once."""
+    from drkf_sfm import cli
+
+    survey = tmp_path / "snow"
+    simulate(SimConf(photos=8, seed=4, texture="snow"), survey, progress=False)
+    out = tmp_path / "out"
+    code = cli.main(["reconstruct", str(survey / "images"), "--output", str(out), "--no-ortho"])
+    tail = capsys.readouterr().out.strip().splitlines()
+    report = json.loads((out / "report.json").read_text())
+    assert code == 1 and report["verdict"]["verdict"] == "failed"
+    assert "FAILED" in tail[-1] and report["registered"] == 0
+    assert report["timings_s"]["map"] < 10
+    assert len(report["left_out"]) == 8

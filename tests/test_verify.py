@@ -110,22 +110,27 @@ def _lattice_pair(rng: np.random.Generator, n: int = 1500):
     return camera, p1, p2
 
 
-def test_matches_no_better_than_chance_are_not_verified():
+def test_matches_no_better_than_chance_are_told_apart():
     rng = np.random.default_rng(3)
     camera, p1, p2 = _lattice_pair(rng)
     tvg = database.two_view_options(0)
     noise = np.c_[np.arange(len(p1)), rng.permutation(len(p2))].astype(np.uint32)
-    plain = pycolmap.estimate_two_view_geometry(camera, p1, camera, p2, noise, tvg)
-    assert len(plain.inlier_matches) >= tvg.min_num_inliers  # RANSAC alone keeps it: the bug
-    geom, tested = database.estimate_pair(camera, p1, camera, p2, noise, tvg, seed=1)
-    assert tested and geom == "chance"
+
+    def judged(q2: np.ndarray) -> tuple[str, bool, int]:
+        geom = pycolmap.estimate_two_view_geometry(camera, p1, camera, q2, noise, tvg)
+        kind = database.strength(geom, len(noise), tvg)
+        return kind, database.beats_chance(camera, p1, camera, q2, noise, geom, tvg, seed=1), \
+            len(geom.inlier_matches)
+
+    kind, beats, k = judged(p2)
+    assert kind == "weak" and k >= tvg.min_num_inliers  # RANSAC alone verifies noise: the bug
+    assert not beats
     # The same keypoints with a real motion (a shift of the ground) for 10 % of the matches
-    # among the noise: weak, tested, and kept.
+    # among the noise: weak, and beats chance.
     true = rng.choice(len(p1), len(p1) // 10, replace=False)
-    p2[noise[true, 1]] = p1[true] + [37.0, -21.0] + rng.normal(0, 0.5, (len(true), 2))
-    geom, tested = database.estimate_pair(camera, p1, camera, p2, noise, tvg, seed=1)
-    assert tested and not isinstance(geom, str) and len(geom.inlier_matches) >= len(true)
-    # A strong pair is not tested at all.
-    p2[noise[:, 1]] = p1 + [37.0, -21.0] + rng.normal(0, 0.5, p1.shape)
-    geom, tested = database.estimate_pair(camera, p1, camera, p2, noise, tvg, seed=1)
-    assert not tested and len(geom.inlier_matches) >= 0.9 * len(p1)
+    q2 = p2.copy()
+    q2[noise[true, 1]] = p1[true] + [37.0, -21.0] + rng.normal(0, 0.5, (len(true), 2))
+    kind, beats, k = judged(q2)
+    assert kind == "weak" and beats and k >= len(true)
+    q2[noise[:, 1]] = p1 + [37.0, -21.0] + rng.normal(0, 0.5, p1.shape)
+    assert judged(q2)[0] == "strong"

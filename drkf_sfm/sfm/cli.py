@@ -177,8 +177,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
         map_time_limit=args.map_time_limit, recover=args.recover, ortho=not args.no_ortho,
         ortho_gsd=args.ortho_gsd)
     rec = reconstruct.main(conf, args.images, args.output)
-    if rec is None:
-        print("drkf-sfm reconstruct: no model could be built; see report.json")
+    if rec is None:  # the diagnosis and the verdict (failed) still end the run
+        _finish("reconstruct", args.output, "no model could be built; see report.json")
         return 1
     status = _finish("reconstruct", args.output, f"{rec.num_reg_images()} images registered, "
                      f"{rec.num_points3D()} points -> {args.output / 'sparse' / '0'}")

@@ -252,16 +252,19 @@ VERIFY_OPTIONS = MappingProxyType({"max_num_trials": 5000, "min_inlier_ratio": 0
                                    "confidence": 0.999, "dyn_num_trials_multiplier": 1.0})
 
 
-# A pair whose inliers are no more than chance gives: learned detectors always return their
+# Photos whose pairs are no better than chance: learned detectors always return their
 # keypoints, so on featureless ground (snow, water) they sit on the JPEG block grid and their
 # mutual-NN matches are noise, yet an F fitted to 1,200 such matches keeps 70-90 "inliers" at
 # 4 px (the lattice lines up with epipolar lines), well above min_num_inliers, and the mapper
-# then spends its whole time limit trying them as initial pairs. So a pair with few inliers
-# for its matches is verified again with its matches shuffled (the same keypoints, the
-# correspondence destroyed, a seeded permutation) and kept only with CHANCE_MARGIN times the
-# inliers the shuffled matches get (an a-contrario test, as AC-RANSAC's; docs/robustness.md).
-CHANCE_TEST_BELOW = 0.2    # inliers / matches under which a pair is tested against chance
-CHANCE_MARGIN = 1.5        # ... and kept only with this many times the shuffled matches' inliers
+# then spends its whole time limit trying them as initial pairs. So the weak pairs (inliers
+# under CHANCE_TEST_BELOW of the matches) of a photo that has no strong pair are verified again
+# with their matches shuffled (the same keypoints, the correspondence destroyed, a seeded
+# permutation) and kept only with CHANCE_MARGIN times the inliers the shuffled matches get (an
+# a-contrario test, as AC-RANSAC's; docs/robustness.md). A photo with a strong pair keeps its
+# weak pairs as COLMAP verifies them: on a real survey many weak pairs carry a few dozen true
+# matches among chance ones, and the mapper places the photo by its strong pairs anyway.
+CHANCE_TEST_BELOW = 0.2    # inliers / matches under which a pair is weak
+CHANCE_MARGIN = 1.5        # a tested pair is kept with this many times the shuffled matches' inliers
 CHANCE_TRIALS = 1000       # RANSAC trials of the shuffled estimate
 
 
@@ -278,20 +281,20 @@ def chance_inliers(camera1, points1: np.ndarray, camera2, points2: np.ndarray, m
     return len(geom.inlier_matches)
 
 
-def estimate_pair(camera1, points1: np.ndarray, camera2, points2: np.ndarray, matches: np.ndarray,
-                  tvg: pycolmap.TwoViewGeometryOptions, seed: int = 0):
-    """One pair's two-view geometry: (the geometry, or None with fewer matches than
-    ``min_num_inliers``, or ``"chance"`` when its inliers are no more than chance gives; whether
-    it was tested against chance)."""
-    if len(matches) < tvg.min_num_inliers:
-        return None, False
-    m = np.ascontiguousarray(matches, np.uint32)
-    geom = pycolmap.estimate_two_view_geometry(camera1, points1, camera2, points2, m, tvg)
-    k = len(geom.inlier_matches)
-    if not tvg.min_num_inliers <= k < CHANCE_TEST_BELOW * len(m):
-        return geom, False
-    chance = chance_inliers(camera1, points1, camera2, points2, m, tvg, seed)
-    return ("chance" if k < CHANCE_MARGIN * chance else geom), True
+def strength(geom, num_matches: int, tvg: pycolmap.TwoViewGeometryOptions) -> str:
+    """``"none"`` (fewer inliers than ``min_num_inliers``), ``"weak"`` or ``"strong"``."""
+    k = 0 if geom is None else len(geom.inlier_matches)
+    if k < tvg.min_num_inliers:
+        return "none"
+    return "weak" if k < CHANCE_TEST_BELOW * num_matches else "strong"
+
+
+def beats_chance(camera1, points1: np.ndarray, camera2, points2: np.ndarray, matches: np.ndarray,
+                 geom, tvg: pycolmap.TwoViewGeometryOptions, seed: int = 0) -> bool:
+    """Whether a pair's verified inliers are at least ``CHANCE_MARGIN`` times what its matches
+    shuffled get."""
+    chance = chance_inliers(camera1, points1, camera2, points2, matches, tvg, seed)
+    return len(geom.inlier_matches) >= CHANCE_MARGIN * chance
 
 
 def two_view_options(random_seed: int = 0, **ransac: float) -> pycolmap.TwoViewGeometryOptions:
@@ -326,35 +329,49 @@ def verify(database_path: str | Path, num_threads: int | None = None, random_see
 
     def estimate(job):
         i1, i2, m = job
-        return estimate_pair(cameras[images[i1].camera_id], points[i1], cameras[images[i2].camera_id],
-                             points[i2], m, tvg, seed=random_seed + pycolmap.image_pair_to_pair_id(i1, i2))
+        if len(m) < tvg.min_num_inliers:
+            return None
+        return pycolmap.estimate_two_view_geometry(
+            cameras[images[i1].camera_id], points[i1], cameras[images[i2].camera_id],
+            points[i2], np.ascontiguousarray(m, np.uint32), tvg)
 
-    verified = inliers = chance = tested = 0
-    with pycolmap.Database.open(str(database_path)) as db, pycolmap.DatabaseTransaction(db), \
-            ThreadPoolExecutor(threads) as pool:
-        results = pool.map(estimate, jobs)  # in order: the database is written in pair order
+    def tested(job_geom) -> bool:
+        (i1, i2, m), geom = job_geom
+        return beats_chance(cameras[images[i1].camera_id], points[i1], cameras[images[i2].camera_id],
+                            points[i2], np.ascontiguousarray(m, np.uint32), geom, tvg,
+                            seed=random_seed + pycolmap.image_pair_to_pair_id(i1, i2))
+
+    bar = dict(unit="pair", disable=not progress or not jobs)
+    with ThreadPoolExecutor(threads) as pool:
         try:
-            for (i1, i2, m), (geom, was_tested) in tqdm(zip(jobs, results), total=len(jobs),
-                                                        desc="verify", unit="pair",
-                                                        disable=not progress or not jobs):
-                # As COLMAP's verifier: too few matches or inliers make a degenerate pair;
-                # so do no more inliers than chance gives
-                chance += isinstance(geom, str)
-                tested += was_tested
-                if (geom is None or isinstance(geom, str)
-                        or len(geom.inlier_matches) < tvg.min_num_inliers):
-                    geom = pycolmap.TwoViewGeometry()
-                    geom.config = pycolmap.TwoViewGeometryConfiguration.DEGENERATE
-                else:
-                    verified += 1
-                    inliers += len(geom.inlier_matches)
-                db.write_two_view_geometry(i1, i2, geom)
+            geoms = list(tqdm(pool.map(estimate, jobs), total=len(jobs), desc="verify", **bar))
+            kinds = [strength(g, len(m), tvg) for (_, _, m), g in zip(jobs, geoms)]
+            strong = {i for (i1, i2, _), k in zip(jobs, kinds) if k == "strong" for i in (i1, i2)}
+            suspects = [n for n, ((i1, i2, _), k) in enumerate(zip(jobs, kinds))
+                        if k == "weak" and not {i1, i2} <= strong]
+            passed = list(tqdm(pool.map(tested, [(jobs[n], geoms[n]) for n in suspects]),
+                               total=len(suspects), desc="verify: photos with no strong pair", **bar)) \
+                if suspects else []
         except BaseException:  # Ctrl-C: drop the queued pairs, let the running ones end
             pool.shutdown(wait=False, cancel_futures=True)
             raise
-    logger.info("Verification: %d of %d pairs verified, %d inlier matches, %d weak pair(s) tested "
-                "against chance (%d threads)", verified, len(jobs), inliers, tested, threads)
+    chance = {n for n, ok in zip(suspects, passed) if not ok}
+    verified = inliers = 0
+    with pycolmap.Database.open(str(database_path)) as db, pycolmap.DatabaseTransaction(db):
+        for n, ((i1, i2, _), geom) in enumerate(zip(jobs, geoms)):
+            # As COLMAP's verifier: too few matches or inliers make a degenerate pair; so do
+            # no more inliers than chance gives
+            if kinds[n] == "none" or n in chance:
+                geom = pycolmap.TwoViewGeometry()
+                geom.config = pycolmap.TwoViewGeometryConfiguration.DEGENERATE
+            else:
+                verified += 1
+                inliers += len(geom.inlier_matches)
+            db.write_two_view_geometry(i1, i2, geom)
+    logger.info("Verification: %d of %d pairs verified, %d inlier matches, %d weak pair(s) of photos "
+                "with no strong pair tested against chance (%d threads)", verified, len(jobs), inliers,
+                len(suspects), threads)
     if chance:
         logger.warning("Verification: %d pair(s) left out: no more inliers than their matches "
-                       "shuffled (featureless ground?)", chance)
+                       "shuffled, and their photos have no strong pair (featureless ground?)", len(chance))
     return verified, inliers
