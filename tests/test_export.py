@@ -310,9 +310,9 @@ def test_html_report_renders_offline_in_chromium(out, tmp_path):
     import cv2
 
     shot = load_pipeline("screenshot_report").screenshot(
-        out / "report.html", tmp_path / "shot.png", width=1000, height=3000)
+        out / "report.html", tmp_path / "shot.png", width=1000, height=6000)
     img = cv2.imread(str(shot))
-    assert img.shape[:2] == (3000, 1000)
+    assert img.shape[:2] == (6000, 1000)  # tall enough for the verdict and orthophoto above the viewer
     assert img.std() > 20                       # not a blank page
     # The 3D viewer drew: its canvas (rows mostly of its background, 250 grey; 520 px tall)
     # holds the sparse points in many photo colours, not an empty box.

@@ -121,3 +121,19 @@ def test_the_default_time_limit_is_recorded(run):
 
     limit = _real(run)["map_time_limit"]
     assert limit == {"limit_s": mapping.default_time_limit(len(run["rec"].images)), "reached": False}
+
+
+def test_a_failed_check_is_the_first_reason():
+    """A model with a suspect share of placed photos and a failed GPS residual: the failed
+    check leads the reasons, whatever the order of the checks."""
+    from drkf_sfm.sfm.verdict import CHECKS, decide
+
+    names = [c.name for c in CHECKS]
+    assert names.index("registered_share") < names.index("gps_median_sigmas")
+    report = {"images": 30, "registered": 29, "points3D": 20000, "mean_reprojection_error_px": 0.5,
+              "georegistration": {"registered": True, "inliers": 20, "per_image": {
+                  f"p{i}.jpg": {"horizontal_m": 4.0 if i < 26 else 80.0} for i in range(29)}},
+              "gps_residuals": {"horizontal_m": {"median": 40.0}}}
+    v = decide(report, sigma_h=5.0, nadir_block=False)
+    assert v["verdict"] == "failed"
+    assert v["reasons"][0].startswith("median horizontal GPS residual") and "failed" in v["reasons"][0]

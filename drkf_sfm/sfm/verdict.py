@@ -124,14 +124,16 @@ def decide(report: Mapping[str, Any], sigma_h: float, nadir_block: bool) -> dict
                        "suspect_if": f"{'>' if c.above else '<'} {c.suspect:g}",
                        "failed_if": f"{'>' if c.above else '<'} {c.failed:g}", "status": status})
         if status != GOOD:
-            reasons.append(f"{c.what}: {values[c.name]:.3g} ({status}: "
-                           f"{'above' if c.above else 'below'} {c.failed if status == FAILED else c.suspect:g})")
+            reasons.append((RANK[status], f"{c.what}: {values[c.name]:.3g} ({status}: "
+                           f"{'above' if c.above else 'below'} {c.failed if status == FAILED else c.suspect:g})"))
         worst = max(worst, status, key=RANK.__getitem__)
     limit = report.get("map_time_limit") or {}
     if limit.get("reached"):
-        reasons.append(f"mapping stopped at its time limit ({limit['limit_s']:.0f} s): the model "
-                       "is what was built by then")
+        reasons.append((RANK[SUSPECT], f"mapping stopped at its time limit ({limit['limit_s']:.0f} s): "
+                        "the model is what was built by then"))
         worst = max(worst, SUSPECT, key=RANK.__getitem__)
+    # the checks that failed come first: the report's first line is why the verdict is what it is
+    reasons = [r for _, r in sorted(reasons, key=lambda r: -r[0])]
     _, off = consistent_photos(report, sigma_h)
     return {"verdict": worst, "reasons": reasons, "checks": checks,
             "registered_consistent": placed_photos(report, sigma_h), "inconsistent": off}
