@@ -38,6 +38,8 @@ NEIGHBOURS = 12  # GPS pairs per photo (the default 20 is most of a 30-photo sur
 SURVEYS: dict[str, dict] = {
     "baseline": {},
     "rolling-shutter": {"rolling_shutter": 0.06, "speed": 15.0},
+    # a slow readout on a fast drone: 2 m of motion during the readout, about 10 px
+    "rolling-shutter-strong": {"rolling_shutter": 0.1, "speed": 20.0},
     "wide-lens": {"camera": "opencv", "k1": -0.08, "hfov": 84.0},
     "crop-rows": {"texture": "rows"},
     "low-overlap": {"overlap": 0.55, "sidelap": 0.45},
