@@ -316,7 +316,10 @@ def verify(database_path: str | Path, num_threads: int | None = None, random_see
     The same per-pair estimate as ``pycolmap.geometric_verification`` (seeded, so the same
     result), run from a thread pool of ``num_threads`` (default: all cores) so that progress
     can be shown: a bar with pairs verified and the time left. Each unordered pair is verified
-    once (the database holds one row per pair). Returns (verified pairs, inlier matches).
+    once (the database holds one row per pair). Then the weak pairs of photos with no strong
+    pair are tested against chance (``beats_chance``) and the failing ones written as
+    degenerate, so the geometries are held in memory until every pair is verified. Returns
+    (verified pairs, inlier matches).
     """
     tvg = two_view_options(random_seed, **ransac)
     threads = num_threads or cpu_count()
