@@ -83,7 +83,7 @@ def run_one(name: str, out: Path, features: str, matcher: str, rerun: bool = Fal
     return {"survey": name, "honest": honest, "changes": SURVEYS[name], "photos": conf.photos,
             "registered": report.get("registered", 0),
             "placed_consistently": v.get("registered_consistent"),
-            "position_median_m": (err.get("position_m") or {}).get("median"),
+            "position_median_m": median,
             "position_median_rel_altitude": (err.get("position_rel_altitude") or {}).get("median"),
             "reprojection_error_px": report.get("mean_reprojection_error_px"),
             "verdict": v.get("verdict"), "first_reason": (v.get("reasons") or [""])[0],

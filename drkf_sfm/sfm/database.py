@@ -330,18 +330,19 @@ def verify(database_path: str | Path, num_threads: int | None = None, random_see
         pair_ids, all_matches = db.read_all_matches()
     jobs = [(*pycolmap.pair_id_to_image_pair(p), m) for p, m in zip(pair_ids, all_matches)]
 
+    def operands(i1: int, i2: int, m: np.ndarray) -> tuple:
+        """camera1, points1, camera2, points2, matches: what both estimates take."""
+        return (cameras[images[i1].camera_id], points[i1], cameras[images[i2].camera_id],
+                points[i2], np.ascontiguousarray(m, np.uint32))
+
     def estimate(job):
-        i1, i2, m = job
-        if len(m) < tvg.min_num_inliers:
+        if len(job[2]) < tvg.min_num_inliers:
             return None
-        return pycolmap.estimate_two_view_geometry(
-            cameras[images[i1].camera_id], points[i1], cameras[images[i2].camera_id],
-            points[i2], np.ascontiguousarray(m, np.uint32), tvg)
+        return pycolmap.estimate_two_view_geometry(*operands(*job), tvg)
 
     def tested(job_geom) -> bool:
         (i1, i2, m), geom = job_geom
-        return beats_chance(cameras[images[i1].camera_id], points[i1], cameras[images[i2].camera_id],
-                            points[i2], np.ascontiguousarray(m, np.uint32), geom, tvg,
+        return beats_chance(*operands(i1, i2, m), geom, tvg,
                             seed=random_seed + pycolmap.image_pair_to_pair_id(i1, i2))
 
     bar = dict(unit="pair", disable=not progress or not jobs)

@@ -141,11 +141,11 @@ class Scene:
         self.terrain = Terrain.random(rng, relief, scale_m=1.5 * conf.altitude)
         sources = texture_sources(conf.texture)
         tex_rng = np.random.default_rng([conf.seed, 1])
-        named = conf.texture if conf.texture in NAMED_TEXTURES else "procedural"
         if sources:
             tiles = photo_tiles(sources, tex_rng, TILES)
             self.texture_source = [str(p) for p in sources[:3]] + (["..."] if len(sources) > 3 else [])
         else:
+            named = conf.texture if conf.texture in NAMED_TEXTURES else "procedural"
             tiles = NAMED_TEXTURES[named](tex_rng, 64)
             self.texture_source = [named]
         # a texel slightly finer than a photo pixel: no visible magnification blur
