@@ -117,10 +117,26 @@ def test_the_map_stage_stops_at_its_time_limit_and_says_so(run, tmp_path):
 
 
 def test_the_default_time_limit_is_recorded(run):
+    """1600 x 1200 photos get the reference limit, 20 s + 4 s a photo."""
+    import pycolmap
+
     from drkf_sfm.sfm import mapping
 
+    with pycolmap.Database.open(str(run["out"] / "database.db")) as db:
+        num_images, pixels = db.num_images(), mapping.database_pixels(db)
+    assert pixels == 1600 * 1200
     limit = _real(run)["map_time_limit"]
-    assert limit == {"limit_s": mapping.default_time_limit(len(run["rec"].images)), "reached": False}
+    assert limit == {"limit_s": 20.0 + 4.0 * num_images, "reached": False}
+
+
+def test_the_default_time_limit_shrinks_with_the_photos():
+    from drkf_sfm.sfm.time_limit import default_time_limit
+
+    assert default_time_limit(30, 1600 * 1200) == default_time_limit(30) == 140.0
+    assert default_time_limit(30, 4000 * 3000) == 140.0  # extraction works at 1600 px at most
+    assert default_time_limit(30, 640 * 480) == 56.0  # 0.4x: 8 s + 1.6 s a photo
+    assert default_time_limit(30, 320 * 240) == 28.0
+    assert default_time_limit(30, 0) == 140.0
 
 
 def test_a_failed_check_is_the_first_reason():

@@ -64,7 +64,8 @@ def _add_keep_going(p: argparse.ArgumentParser) -> None:
                    help="the orthophoto's pixel size (default: the photos' ground sample distance)")
     p.add_argument("--map-time-limit", type=float, default=None, metavar="SECONDS",
                    help="stop mapping (every pass included) after this long and keep the model "
-                        "built so far (default: 20 s + 4 s a photo; 0: no limit)")
+                        "built so far (default: 20 s + 4 s a photo for 1600 x 1200 photos, less for "
+                        "smaller ones; 0: no limit)")
 
 
 def _finish(command: str, output_dir: Path, fallback: str) -> int:

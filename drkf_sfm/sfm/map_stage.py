@@ -218,7 +218,8 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     timer = stages or Stages(output_dir)
     with pycolmap.Database.open(str(database_path)) as db:
         num_db_images = db.num_images()
-    deadline = mapping.Deadline(mapping.default_time_limit(num_db_images)
+        pixels = mapping.database_pixels(db) if time_limit_s is None else None
+    deadline = mapping.Deadline(mapping.default_time_limit(num_db_images, pixels)
                                 if time_limit_s is None else time_limit_s)
     stage = _Stage(database_path, image_dir, gps, use_priors, verbose, max_error, vertical,
                    mapper, camera_model, gps_sigma_h, settings, deadline)

@@ -23,7 +23,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 from ..errors import UserError
 from . import rescue as rescue_pass
 from .database import set_colmap_verbosity
-from .time_limit import Deadline, default_time_limit  # noqa: F401 (the stage's API)
+from .time_limit import Deadline, database_pixels, default_time_limit  # noqa: F401 (the stage's API)
 
 logger = logging.getLogger(__name__)
 

@@ -10,11 +10,18 @@ import math
 import time
 from typing import Any
 
-# The map stage's default time limit (all passes, re-maps included): pycolmap's own SIFT
-# pipeline took 22 s for 11 photos and about 250 s for 75 on these machines; 20 s + 4 s a photo
-# stays within 3x that (66 s, 750 s) and about twice our usual mapping time (docs/robustness.md).
+# The map stage's default time limit (all passes, re-maps included), set against pycolmap's own
+# SIFT pipeline on these machines: for 1600 x 1200 photos it took 22 s for 11 and about 250 s
+# for 75; 20 s + 4 s a photo stays within 3x that (66 s, 750 s) and about twice our usual
+# mapping time. Smaller photos give SIFT fewer features and pycolmap's whole pipeline runs
+# faster (20-51 s for 30 photos of 640 x 480, 0.7-1.7 s a photo), while the learned features
+# keep their budget and a mapper that cannot succeed still runs to the limit: so the limit
+# shrinks with the square root of the photos' size below MAP_TIME_REFERENCE_PIXELS
+# (640 x 480: 0.4x, 8 s + 1.6 s a photo; docs/robustness.md). Larger photos keep the
+# reference's limit: extraction works at 1600 px at most.
 MAP_TIME_BASE_S = 20.0
 MAP_TIME_PER_IMAGE_S = 4.0
+MAP_TIME_REFERENCE_PIXELS = 1600 * 1200
 
 
 class Deadline:
@@ -44,6 +51,23 @@ class Deadline:
         return {"limit_s": self.limit_s, "reached": self.reached}
 
 
-def default_time_limit(num_images: int) -> float:
-    """The map stage's default limit: ``MAP_TIME_BASE_S`` + ``MAP_TIME_PER_IMAGE_S`` a photo."""
-    return MAP_TIME_BASE_S + MAP_TIME_PER_IMAGE_S * num_images
+def size_scale(pixels: float | None) -> float:
+    """The limit's factor for photos of ``pixels`` (width x height; None: 1): the square root
+    of their share of MAP_TIME_REFERENCE_PIXELS, at most 1."""
+    if not pixels or pixels <= 0:
+        return 1.0
+    return min(1.0, math.sqrt(pixels / MAP_TIME_REFERENCE_PIXELS))
+
+
+def default_time_limit(num_images: int, pixels: float | None = None) -> float:
+    """The map stage's default limit for ``num_images`` photos of ``pixels`` each (their
+    median): ``MAP_TIME_BASE_S`` + ``MAP_TIME_PER_IMAGE_S`` a photo, times ``size_scale``."""
+    return round(size_scale(pixels) * (MAP_TIME_BASE_S + MAP_TIME_PER_IMAGE_S * num_images), 1)
+
+
+def database_pixels(db: Any) -> float | None:
+    """The median photo size (width x height) of an open pycolmap ``Database``; None without
+    images."""
+    cameras = {c.camera_id: c.width * c.height for c in db.read_all_cameras()}
+    sizes = sorted(cameras[im.camera_id] for im in db.read_all_images() if im.camera_id in cameras)
+    return float(sizes[len(sizes) // 2]) if sizes else None
