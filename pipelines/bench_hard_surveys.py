@@ -57,22 +57,27 @@ SURVEYS: dict[str, dict] = {
                           "speed": 20.0, "yaw_jitter": 20.0, "tilt_jitter": 6.0, "gps_noise": (8.0, 15.0),
                           "gps_altitude_drift": 60.0, "wrong_gps": 5},
 }
+# surveys reconstructed with settings of their own (the same photos as the survey named first)
+CORRECTED = {"rolling-shutter-corrected": ("rolling-shutter", {"rolling_shutter_readout": 0.06}),
+             "rolling-shutter-strong-corrected": ("rolling-shutter-strong",
+                                                  {"rolling_shutter_readout": 0.1})}
 # a verdict is honest unless it says good about a model whose median camera error exceeds this
 # many times the GPS prior's horizontal sigma (the verdict issue's gate)
 HONEST_SIGMAS = 3.0
 
 
 def run_one(name: str, out: Path, features: str, matcher: str, rerun: bool = False) -> dict:
-    folder = out / name
-    conf = SimConf(**{**BASE, **SURVEYS[name]})
-    simulate(conf, folder / "survey", progress=False)
-    recon = folder / f"recon-{features}-{matcher}"
+    survey, settings = CORRECTED.get(name, (name, {}))
+    conf = SimConf(**{**BASE, **SURVEYS[survey]})
+    simulate(conf, out / survey / "survey", progress=False)
+    folder = out / survey
+    recon = folder / f"recon-{features}-{matcher}" if survey == name else folder / f"recon-{name}"
     if rerun and recon.exists():
         import shutil
         shutil.rmtree(recon)
     t0 = time.perf_counter()
     rec = reconstruct.run(folder / "survey" / "images", recon, features=features, matcher=matcher,
-                          device="cpu", num_neighbors=NEIGHBOURS)
+                          device="cpu", num_neighbors=NEIGHBOURS, **settings)
     wall = time.perf_counter() - t0
     report = json.loads((recon / "report.json").read_text())
     err = pose_errors(recon / "sparse" / "0", folder / "survey" / "truth.json") if rec else {}
@@ -80,7 +85,8 @@ def run_one(name: str, out: Path, features: str, matcher: str, rerun: bool = Fal
     sigma_h = reconstruct.ReconstructConf().gps_std[0]
     median = (err.get("position_m") or {}).get("median")
     honest = v.get("verdict") != "good" or (median is not None and median <= HONEST_SIGMAS * sigma_h)
-    return {"survey": name, "honest": honest, "changes": SURVEYS[name], "photos": conf.photos,
+    return {"survey": name, "honest": honest, "changes": {**SURVEYS[survey], **settings},
+            "photos": conf.photos,
             "registered": report.get("registered", 0),
             "placed_consistently": v.get("registered_consistent"),
             "position_median_m": median,
@@ -132,10 +138,11 @@ def main() -> int:
     p.add_argument("--rerun", action="store_true",
                    help="reconstruct again from scratch (timings measured in this invocation)")
     args = p.parse_args()
-    names = args.only.split(",") if args.only else list(SURVEYS)
-    unknown = [n for n in names if n not in SURVEYS]
+    every = [*SURVEYS, *CORRECTED]
+    names = args.only.split(",") if args.only else every
+    unknown = [n for n in names if n not in every]
     if unknown:
-        p.error(f"unknown survey {', '.join(unknown)}; choose from {', '.join(SURVEYS)}")
+        p.error(f"unknown survey {', '.join(unknown)}; choose from {', '.join(every)}")
     summary_path = args.output / "summary.json"
     old = json.loads(summary_path.read_text()) if summary_path.is_file() else {"rows": []}
     rows = {(r["survey"], r.get("features", "drkf")): r for r in old["rows"]}
@@ -143,12 +150,12 @@ def main() -> int:
         row = run_one(name, args.output, args.features, args.matcher, args.rerun)
         row["features"] = args.features
         if args.peer:
-            row.update(run_peer(name, args.output, args.rerun))
+            row.update(run_peer(CORRECTED.get(name, (name,))[0], args.output, args.rerun))
             if row["map_s"] and row["peer_wall_s"]:
                 row["map_over_peer"] = round(row["map_s"] / row["peer_wall_s"], 3)
         rows[(name, args.features)] = row
         print(json.dumps(row), flush=True)
-        ordered = [rows[k] for k in sorted(rows, key=lambda k: (list(SURVEYS).index(k[0]), k[1]))]
+        ordered = [rows[k] for k in sorted(rows, key=lambda k: (every.index(k[0]), k[1]))]
         write_json(summary_path, {"command": "python pipelines/bench_hard_surveys.py " + " ".join(sys.argv[1:]),
                                   "base": BASE, "rows": ordered})
         write_text(args.output / "summary.md", markdown(ordered))

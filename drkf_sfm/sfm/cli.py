@@ -66,6 +66,11 @@ def _add_keep_going(p: argparse.ArgumentParser) -> None:
                    help="stop mapping (every pass included) after this long and keep the model "
                         "built so far (default: 20 s + 4 s a photo for 1600 x 1200 photos, less for "
                         "smaller ones; 0: no limit)")
+    p.add_argument("--rolling-shutter-readout", type=float, default=0.0, metavar="MS",
+                   help="the camera's rolling-shutter readout time in milliseconds (e.g. 33 for "
+                        "a Phantom 4): after mapping, each observation is corrected for the "
+                        "drone's motion during the readout, from the photos' EXIF capture "
+                        "times (default 0: a global shutter, no correction)")
 
 
 def _finish(command: str, output_dir: Path, fallback: str) -> int:
@@ -176,7 +181,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
         mapper=args.mapper, mapper_options=_parse_options(args.mapper_option),
         hold_focal=args.hold_focal, executor=args.executor, cluster=args.cluster,
         map_time_limit=args.map_time_limit, recover=args.recover, ortho=not args.no_ortho,
-        ortho_gsd=args.ortho_gsd)
+        ortho_gsd=args.ortho_gsd, rolling_shutter_readout=_readout_s(args))
     rec = reconstruct.main(conf, args.images, args.output)
     if rec is None:  # the diagnosis and the verdict (failed) still end the run
         _finish("reconstruct", args.output, "no model could be built; see report.json")
@@ -184,6 +189,14 @@ def _reconstruct(args: argparse.Namespace) -> int:
     status = _finish("reconstruct", args.output, f"{rec.num_reg_images()} images registered, "
                      f"{rec.num_points3D()} points -> {args.output / 'sparse' / '0'}")
     return 0 if args.keep_going else status
+
+
+def _readout_s(args: argparse.Namespace) -> float:
+    """``--rolling-shutter-readout`` in seconds (checked: 0-200 ms)."""
+    ms = args.rolling_shutter_readout
+    if not 0 <= ms <= 200:
+        raise UserError(f"--rolling-shutter-readout takes 0-200 ms, not {ms:g}")
+    return ms / 1000.0
 
 
 def _parse_options(items: list[str]) -> dict:
@@ -242,7 +255,8 @@ def _map(args: argparse.Namespace) -> int:
                                            hold_focal=args.hold_focal,
                                            time_limit_s=args.map_time_limit,
                                            recover=args.recover, ortho=not args.no_ortho,
-                                           ortho_gsd=args.ortho_gsd)
+                                           ortho_gsd=args.ortho_gsd,
+                                           rolling_shutter_readout=_readout_s(args))
     if rec is None:
         print("drkf-sfm map: no model could be built")
         return 1

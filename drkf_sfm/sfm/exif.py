@@ -32,6 +32,7 @@ _TAGS = {
     0xA20E: "FocalPlaneXResolution", 0xA20F: "FocalPlaneYResolution",
     0xA210: "FocalPlaneResolutionUnit",
     0xA002: "PixelXDimension", 0xA003: "PixelYDimension",
+    0x0132: "DateTime", 0x9003: "DateTimeOriginal", 0x9291: "SubSecTimeOriginal",
 }
 _GPS_TAGS = {
     0x0001: "GPSLatitudeRef", 0x0002: "GPSLatitude", 0x0003: "GPSLongitudeRef",

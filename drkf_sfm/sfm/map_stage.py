@@ -21,6 +21,7 @@ import pycolmap
 from .. import export
 from . import camera_model as camera_models
 from . import database, georef, mapping, report, verdict
+from . import rolling_shutter as rolling
 from .stages import Stages
 
 logger = logging.getLogger(__name__)
@@ -29,8 +30,8 @@ logger = logging.getLogger(__name__)
 GEOREF_MAX_ERROR = 15.0
 RECOVER = ("auto", "always", "never")
 # What a mapping attempt leaves in its Stages' data, carried over from the attempt kept.
-ATTEMPT_KEYS = ("rescue", "mapping_focal", "camera_model", "focal_vs_prior", "warnings",
-                "dropped_far_from_gps")
+ATTEMPT_KEYS = ("rescue", "mapping_focal", "camera_model", "rolling_shutter", "focal_vs_prior",
+                "warnings", "dropped_far_from_gps")
 REPORT_KEYS = (*ATTEMPT_KEYS, "steering", "map_time_limit", "recovery")
 # The rungs, in order; each applies only where it changes something (``_rungs``).
 RUNGS = ("focal-held", "focal-refined", "strong-priors", "without-contradicting")
@@ -59,11 +60,12 @@ class _Stage:
     """The settings every attempt shares."""
 
     def __init__(self, database_path, image_dir, gps, use_priors, verbose, max_error, vertical,
-                 mapper, camera_model, gps_sigma_h, settings, deadline):
+                 mapper, camera_model, gps_sigma_h, settings, deadline, readout_s=0.0):
         self.database_path, self.image_dir, self.gps = Path(database_path), Path(image_dir), gps
         self.use_priors, self.verbose, self.max_error = use_priors, verbose, max_error
         self.vertical, self.mapper, self.camera_model = vertical, mapper, camera_model
         self.gps_sigma_h, self.settings, self.deadline = gps_sigma_h, settings, deadline
+        self.readout_s = readout_s
 
     def map(self, a: _Attempt) -> None:
         """Map, refine the lens and compare the focal with its prior, into ``a``."""
@@ -80,8 +82,12 @@ class _Stage:
                                            hold_focal=auto and a.hold_focal, deadline=self.deadline)
 
         rec = camera_models.map_and_refine(map_once, a.options, timer, refine_lens=auto)
-        if rec is not None and auto:
-            mapping.write_model(rec, a.model_dir)  # the refined lens
+        if rec is not None and self.readout_s > 0:
+            t1 = time.perf_counter()
+            timer.data["rolling_shutter"] = self.correct_readout(rec)
+            timer.add("map", time.perf_counter() - t1)  # part of the map stage's time
+        if rec is not None and (auto or self.readout_s > 0):
+            mapping.write_model(rec, a.model_dir)  # the refined lens, the corrected model
         if rec is not None:
             table, warnings = camera_models.focal_against_prior(rec, self.database_path)
             if "warning" in timer.data.get("camera_model", {}):  # a held focal not re-mapped
@@ -90,6 +96,17 @@ class _Stage:
             if warnings:
                 timer.data["warnings"] = warnings
         a.rec, a.seconds = rec, time.perf_counter() - t0
+
+    def correct_readout(self, rec: pycolmap.Reconstruction) -> dict[str, Any]:
+        """The rolling-shutter correction of ``rec`` in place; what was done, for the report."""
+        names = sorted(im.name for im in rec.images.values() if im.has_pose)
+        times = rolling.capture_times(self.image_dir, names)
+        if len(times) < 2:
+            msg = (f"rolling-shutter correction skipped: {len(times)} of {len(names)} photos "
+                   "have an EXIF capture time (DateTimeOriginal), at least 2 are needed")
+            logger.warning("[map] %s", msg)
+            return {"readout_s": self.readout_s, "photos_corrected": 0, "skipped": msg}
+        return rolling.correct(rec, times, self.readout_s)
 
     def georegister(self, a: _Attempt) -> None:
         rec, timer = a.rec, a.stages
@@ -205,7 +222,8 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                      gps_sigma_h: float = database.DEFAULT_GPS_STD[0],
                      time_limit_s: float | None = None,
                      recover: str = "auto", ortho: bool = True,
-                     ortho_gsd: float | None = None) -> pycolmap.Reconstruction | None:
+                     ortho_gsd: float | None = None,
+                     rolling_shutter_readout: float = 0.0) -> pycolmap.Reconstruction | None:
     """Map (unless ``skip_mapping`` and a model exists), geo-register, judge, write the report.
 
     ``camera_model="auto"``: the database holds SIMPLE_RADIAL cameras; after mapping the model
@@ -213,7 +231,9 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     bounds every mapping pass and rung together (None: ``mapping.default_time_limit``; 0: no
     limit). ``recover``: ``auto`` tries the recovery rungs when the verdict is not good,
     ``always`` tries them all, ``never`` keeps the first model. ``ortho``, ``ortho_gsd``: the
-    surface model and orthophoto of the exports (``export.write_all``)."""
+    surface model and orthophoto of the exports (``export.write_all``).
+    ``rolling_shutter_readout``: the sensor's readout time (s); after mapping, every attempt's
+    model is corrected for it (``rolling_shutter.correct``)."""
     output_dir = Path(output_dir)
     timer = stages or Stages(output_dir)
     with pycolmap.Database.open(str(database_path)) as db:
@@ -222,7 +242,8 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     deadline = mapping.Deadline(mapping.default_time_limit(num_db_images, pixels)
                                 if time_limit_s is None else time_limit_s)
     stage = _Stage(database_path, image_dir, gps, use_priors, verbose, max_error, vertical,
-                   mapper, camera_model, gps_sigma_h, settings, deadline)
+                   mapper, camera_model, gps_sigma_h, settings, deadline,
+                   readout_s=rolling_shutter_readout)
     first = _Attempt("first", output_dir, timer, mapper_options or {}, hold_focal)
     mapped = not (skip_mapping and mapping.is_complete(first.model_dir))
     if mapped:

@@ -68,6 +68,9 @@ class ReconstructConf:
     # seconds for the map stage, every pass included; None: mapping.default_time_limit, 0: none
     map_time_limit: float | None = None
     recover: str = "auto"  # auto | always | never: the recovery rungs (map_stage.RUNGS)
+    # the sensor's readout time (s): the model is corrected for it after mapping
+    # (sfm.rolling_shutter); 0: a global shutter
+    rolling_shutter_readout: float = 0.0
     ortho: bool = True  # dsm.tif and orthophoto.tif (export.dsm, export.orthophoto)
     ortho_gsd: float | None = None  # the orthophoto's pixel (m); None: the photos' own
     executor: str = "local"  # local | dask | ray: where extraction and matching compute
@@ -191,7 +194,9 @@ class _Run:
         self.import_(survey, priors)
         key = digest(self.stages.key("import"), priors, self.conf.mapper_options,
                      *([self.conf.mapper] if self.conf.mapper != "incremental" else []),
-                     *(["hold_focal"] if self.conf.hold_focal else []))
+                     *(["hold_focal"] if self.conf.hold_focal else []),
+                     *([f"readout={self.conf.rolling_shutter_readout}"]
+                       if self.conf.rolling_shutter_readout else []))
         skip = self.stages.done("map", key)
         if not skip:
             self.stages.forget("map")
@@ -204,7 +209,8 @@ class _Run:
                                mapper=self.conf.mapper, camera_model=self.conf.camera_model,
                                hold_focal=self.conf.hold_focal, gps_sigma_h=self.conf.gps_std[0],
                                time_limit_s=self.conf.map_time_limit, recover=self.conf.recover,
-                               ortho=self.conf.ortho, ortho_gsd=self.conf.ortho_gsd)
+                               ortho=self.conf.ortho, ortho_gsd=self.conf.ortho_gsd,
+                               rolling_shutter_readout=self.conf.rolling_shutter_readout)
         if rec is not None:
             self.stages.mark("map", key)
         return rec

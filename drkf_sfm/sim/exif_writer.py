@@ -1,5 +1,5 @@
 """A minimal EXIF (APP1) writer: make, model, pixel size, focal length, focal-plane
-resolution and GPS, the tags ``sfm.exif`` and COLMAP read. Written by hand (little-endian
+resolution, capture time and GPS, the tags ``sfm.exif`` and COLMAP read. Written by hand (little-endian
 TIFF) so that the simulator needs no imaging library beyond OpenCV's JPEG encoder, and so the
 bytes are exactly reproducible for a seed.
 """
@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import math
 import struct
+from datetime import datetime, timedelta
 from fractions import Fraction
 
 _BYTE, _ASCII, _SHORT, _LONG, _RATIONAL = 1, 2, 3, 4, 5
+# capture times are written as seconds after this (local time, as cameras write it)
+EPOCH = datetime(2026, 6, 1, 10, 0, 0)
 
 
 def _rational(value: float, denominator: int = 1_000_000) -> tuple[int, int]:
@@ -57,9 +60,20 @@ def _ifd(entries: list[tuple[int, int, object]], offset: int) -> tuple[bytes, by
     return out + struct.pack("<I", 0), data
 
 
+def _time_tags(time_s: float | None) -> list[tuple[int, int, object]]:
+    if time_s is None:
+        return []
+    ms = int(round(time_s * 1000))
+    stamp = EPOCH + timedelta(milliseconds=ms - ms % 1000)
+    return [(0x9003, _ASCII, stamp.strftime("%Y:%m:%d %H:%M:%S")),
+            (0x9291, _ASCII, f"{ms % 1000:03d}")]
+
+
 def exif_app1(make: str, model: str, width: int, height: int, focal_mm: float,
-              focal_plane_res_per_cm: float, lat: float, lon: float, alt: float) -> bytes:
-    """The APP1 segment (marker and length included) of one photo."""
+              focal_plane_res_per_cm: float, lat: float, lon: float, alt: float,
+              time_s: float | None = None) -> bytes:
+    """The APP1 segment (marker and length included) of one photo; ``time_s``: its capture
+    time, seconds after ``EPOCH`` (DateTimeOriginal and SubSecTimeOriginal, in ms)."""
     if not all(math.isfinite(v) for v in (focal_mm, focal_plane_res_per_cm, lat, lon, alt)):
         raise ValueError("EXIF values must be finite")
     # Layout: header | IFD0 | ExifIFD | GPSIFD, each IFD with its data right after it.
@@ -73,7 +87,8 @@ def exif_app1(make: str, model: str, width: int, height: int, focal_mm: float,
                      (0xA002, _LONG, width), (0xA003, _LONG, height),
                      (0xA20E, _RATIONAL, _rational(focal_plane_res_per_cm)),
                      (0xA20F, _RATIONAL, _rational(focal_plane_res_per_cm)),
-                     (0xA210, _SHORT, 3)], exif_at)  # 3: per centimetre (EXIF standard unit)
+                     (0xA210, _SHORT, 3),  # 3: per centimetre (EXIF standard unit)
+                     *_time_tags(time_s)], exif_at)
         gps = _ifd([
             (0x0001, _ASCII, "N" if lat >= 0 else "S"), (0x0002, _RATIONAL, _dms(lat)),
             (0x0003, _ASCII, "E" if lon >= 0 else "W"), (0x0004, _RATIONAL, _dms(lon)),

@@ -247,6 +247,11 @@ class Scene:
             noisy[i, :2] += rng.uniform(80, 150) * np.array([np.cos(angle), np.sin(angle)])
         return georef.enu_to_lla(noisy, self.conf.origin)
 
+    def capture_times(self) -> np.ndarray:
+        """(N,) seconds after the first photo: the flight from photo to photo at ``speed``."""
+        steps = np.linalg.norm(np.diff(self.plan.centres, axis=0), axis=1)
+        return np.concatenate([[0.0], np.cumsum(steps / self.conf.speed)])
+
     def wrong_gps_photos(self) -> list[int]:
         """The photos given a GPS glitch: spread over the flight, never the first or last."""
         k = self.conf.wrong_gps
@@ -262,7 +267,7 @@ class Scene:
         plan, names = self.plan, self.names()
         wrong = set(self.wrong_gps_photos())
         lla_true = georef.enu_to_lla(plan.centres, self.conf.origin)
-        gps = self.gps()
+        gps, times = self.gps(), self.capture_times()
         t = -np.einsum("nij,nj->ni", plan.R, plan.centres)
         conf = dataclasses.asdict(self.conf)
         return {"format": 1, "frame": georef.CRS_DESCRIPTION, "origin": list(self.conf.origin),
@@ -272,7 +277,8 @@ class Scene:
                 "images": [{"name": n, "R": plan.R[i].tolist(), "t": t[i].tolist(),
                             "centre_enu": plan.centres[i].tolist(),
                             "centre_wgs84": lla_true[i].tolist(), "gps": gps[i].tolist(),
-                            "strip": int(plan.strip[i]), "wrong_gps": i in wrong}
+                            "strip": int(plan.strip[i]), "wrong_gps": i in wrong,
+                            "time_s": float(times[i])}
                            for i, n in enumerate(names)]}
 
     def jpeg(self, i: int, gps: np.ndarray) -> bytes:
@@ -284,7 +290,8 @@ class Scene:
         app1 = exif_writer.exif_app1(
             "drkf-sim", f"SIM-{self.camera.model}", self.camera.width, self.camera.height,
             focal_mm=self.camera.focal * pitch_mm, focal_plane_res_per_cm=10.0 / pitch_mm,
-            lat=float(gps[0]), lon=float(gps[1]), alt=float(gps[2]))
+            lat=float(gps[0]), lon=float(gps[1]), alt=float(gps[2]),
+            time_s=float(self.capture_times()[i]))
         return exif_writer.insert_app1(buf.tobytes(), app1)
 
 
