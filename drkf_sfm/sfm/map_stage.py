@@ -100,6 +100,10 @@ class _Stage:
     def correct_readout(self, rec: pycolmap.Reconstruction) -> dict[str, Any]:
         """The rolling-shutter correction of ``rec`` in place; what was done, for the report."""
         names = sorted(im.name for im in rec.images.values() if im.has_pose)
+        if self.deadline.passed():
+            msg = "rolling-shutter correction skipped: the map stage's time limit was reached"
+            logger.warning("[map] %s", msg)
+            return {"readout_s": self.readout_s, "photos_corrected": 0, "skipped": msg}
         times = rolling.capture_times(self.image_dir, names)
         if len(times) < 2:
             msg = (f"rolling-shutter correction skipped: {len(times)} of {len(names)} photos "
