@@ -127,7 +127,9 @@ def continue_from_shipped(output: Path, iterations: int) -> tuple[str, Path, int
     if record.is_file():
         last = json.loads(record.read_text())
         ckpt = output / last["run"] / "checkpoint.pt"
-        step = torch.load(ckpt, weights_only=False)["step"] if ckpt.is_file() else 0
+        # mapped, not read: only its step is wanted here (the trainer loads it after)
+        step = (torch.load(ckpt, weights_only=False, mmap=True, map_location="cpu")["step"]
+                if ckpt.is_file() else 0)
         if step < iterations:
             return last["run"], Path(last["init"]), int(last["start"]), last["label"]
     entry = shipped_entry()
