@@ -267,3 +267,62 @@ def test_the_radial_term_stays_free_while_the_focal_is_held(distorted_block, tmp
     rec = mapping.run_mapping(database, images, tmp_path / "sparse" / "0", hold_focal=True)
     f, _, _, k = rec.cameras[prior.camera_id].params
     assert f == prior.params[0] and k < -0.01  # a barrel lens (truth k1 -0.06)
+
+
+
+def _block(focal: float, altitude: float, relief: float, tilt_deg: float,
+           seed: int = 0) -> pycolmap.Reconstruction:
+    """A 4 x 3 block of cameras ``altitude`` m over ground points, its observations exact for
+    ``focal``; ``relief``: the ground's height range (m), ``tilt_deg``: each camera's tilt."""
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    X = np.c_[rng.uniform(-70, 130, (3000, 2)), rng.uniform(0, relief, 3000)]
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", focal, 640, 480)
+    rec.add_camera_with_trivial_rig(cam)
+    obs = {}
+    for i in range(12):
+        c = np.array([30.0 * (i % 4), 30.0 * (i // 4), altitude])
+        tilt = cv2.Rodrigues(np.radians(tilt_deg) * rng.normal(size=3))[0]
+        R = tilt @ np.diag([1.0, -1.0, -1.0])
+        uv = np.array(cam.img_from_cam(X @ R.T - R @ c))
+        ok = np.flatnonzero((uv > 0).all(1) & (uv[:, 0] < 640) & (uv[:, 1] < 480))
+        im = pycolmap.Image(name=f"{i}.jpg", camera_id=1, image_id=i + 1, points2D=pycolmap.Point2DList(
+            [pycolmap.Point2D(xy) for xy in uv[ok]]))
+        rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
+        for j, p in enumerate(ok):
+            obs.setdefault(int(p), []).append((i + 1, j))
+    for p, els in obs.items():
+        if len(els) >= 2:
+            track = pycolmap.Track()
+            for i, j in els:
+                track.add_element(i, j)
+            pid = rec.add_point3D(X[p], track)
+            for i, j in els:
+                rec.image(i).set_point3D_for_point2D(j, pid)
+    return rec
+
+
+def test_a_focal_the_images_cannot_tell_goes_to_its_exif_prior():
+    """Flat ground, nadir cameras: a 625 px camera at 125 m sees what a 500 px one sees at
+    100 m, so a block mapped at 1.25x its EXIF focal reprojects as well at the prior, which is
+    kept."""
+    rec = _block(625.0, altitude=125.0, relief=0.0, tilt_deg=0.0)
+    assert camera_model._error(rec) < 1e-6
+    kept, decision = camera_model.focal_at_prior(rec, {1: 500.0})
+    assert decision["kept"] == "prior" and kept is not rec
+    assert kept.cameras[1].mean_focal_length() == pytest.approx(500.0)
+    assert camera_model._error(kept) < 1e-3
+    # within PRIOR_TRIAL_DEVIATION of the prior nothing is tried
+    assert camera_model.focal_at_prior(rec, {1: 600.0}) == (rec, None)
+
+
+def test_a_wrong_prior_is_left_alone_where_the_images_tell_the_focal():
+    """Relief and tilted views fix the focal: a prior 20 % off costs error and is not kept."""
+    rec = _block(500.0, altitude=100.0, relief=40.0, tilt_deg=8.0)
+    kept, decision = camera_model.focal_at_prior(rec, {1: 400.0})
+    assert decision["kept"] == "mapped" and kept is rec
+    assert decision["error_at_prior_px"] > 1.5 * decision["error_mapped_px"] + 0.01
+    assert rec.cameras[1].mean_focal_length() == pytest.approx(500.0)

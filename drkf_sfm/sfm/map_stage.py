@@ -30,8 +30,8 @@ logger = logging.getLogger(__name__)
 GEOREF_MAX_ERROR = 15.0
 RECOVER = ("auto", "always", "never")
 # What a mapping attempt leaves in its Stages' data, carried over from the attempt kept.
-ATTEMPT_KEYS = ("rescue", "mapping_focal", "camera_model", "rolling_shutter", "focal_vs_prior",
-                "warnings", "dropped_far_from_gps")
+ATTEMPT_KEYS = ("rescue", "mapping_focal", "camera_model", "rolling_shutter", "focal_at_prior",
+                "focal_vs_prior", "warnings", "dropped_far_from_gps")
 REPORT_KEYS = (*ATTEMPT_KEYS, "steering", "map_time_limit", "recovery")
 # The rungs, in order; each applies only where it changes something (``_rungs``).
 RUNGS = ("focal-held", "focal-refined", "strong-priors", "without-contradicting")
@@ -86,6 +86,13 @@ class _Stage:
             t1 = time.perf_counter()
             timer.data["rolling_shutter"] = self.correct_readout(rec)
             timer.add("map", time.perf_counter() - t1)  # part of the map stage's time
+        if rec is not None and auto and mapping.user_focal_choice(a.options) is None:
+            t1 = time.perf_counter()
+            rec, decision = camera_models.focal_at_prior(
+                rec, camera_models.prior_focals(self.database_path))
+            if decision is not None:
+                timer.data["focal_at_prior"] = decision
+            timer.add("camera_model", time.perf_counter() - t1)
         if rec is not None and (auto or self.readout_s > 0):
             mapping.write_model(rec, a.model_dir)  # the refined lens, the corrected model
         if rec is not None:
