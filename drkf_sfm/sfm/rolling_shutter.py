@@ -122,10 +122,10 @@ def correct(rec: pycolmap.Reconstruction, times: Mapping[str, float], readout_s:
     """Correct ``rec`` in place for a rolling shutter of ``readout_s`` (top row first), from the
     capture ``times`` by photo name; returns what was done (for report.json)."""
     images = {im.image_id: im for im in rec.images.values() if im.has_pose}
-    original = {}
+    original = {}  # image id -> (2D point indices, their 3D point ids, observed xy)
     for image_id, im in images.items():
-        idx, _ = _observations(im)
-        original[image_id] = (idx, np.array([im.points2D[j].xy for j in idx]).reshape(-1, 2))
+        idx, ids = _observations(im)
+        original[image_id] = (idx, ids, np.array([im.points2D[j].xy for j in idx]).reshape(-1, 2))
     shifts: list[float] = []
     speeds: dict[str, float] = {}
     for _ in range(iterations):
@@ -133,12 +133,11 @@ def correct(rec: pycolmap.Reconstruction, times: Mapping[str, float], readout_s:
         vel = velocities(centres, times)
         shifts = []
         for image_id, im in images.items():
-            idx, xy = original[image_id]
+            idx, ids, xy = original[image_id]
             v = vel.get(im.name)
             if v is None or not len(idx):
                 continue
             cam = im.camera
-            ids = np.array([im.points2D[j].point3D_id for j in idx], dtype=np.int64)
             xyz = np.array([rec.points3D[p].xyz for p in ids])
             pose = im.cam_from_world()
             in_cam = xyz @ pose.rotation.matrix().T + pose.translation
