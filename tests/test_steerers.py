@@ -174,3 +174,17 @@ def test_an_order_8_steerer_matches_at_every_45_degree_power(tmp_path):
         d1 = torch.nn.functional.normalize(d0 @ torch.from_numpy(mats[power].T), dim=1)
         m0, _, info = matcher.match(matcher.prepare({"descriptors": d0}), matcher.prepare({"descriptors": d1}))
         assert info == {"steer_power": power} and torch.equal(m0, torch.arange(200))
+
+
+def test_a_benchmark_method_spec_sets_the_matchers_settings():
+    """``FEATURES+CONF@key=value``: the named conf with those settings, bound to the features'
+    steerer; a malformed setting is a one-line error."""
+    from drkf_sfm.bench.evaluate import default_matcher, matcher_settings, method_matcher
+
+    assert matcher_settings("mutual-nn-steered-subset@ratio=0.9@mode=max-matches") == (
+        "mutual-nn-steered-subset", {"ratio": 0.9, "mode": "max-matches"})
+    m = method_matcher("aliked-n16rot+mutual-nn-steered-subset@ratio=0.9", default_matcher())
+    assert (m.conf["ratio"], m.conf["mode"], m.conf["steerer"]) == (0.9, "subset", "aliked-n16rot")
+    assert method_matcher("sift", default_matcher()) is not m
+    with pytest.raises(UserError, match="key=value"):
+        method_matcher("aliked-n16rot+mutual-nn-steered-subset@0.9", default_matcher())
