@@ -1,6 +1,7 @@
 """DRKF v3: the RKF student distilled from the steered peer (ALIKED-n16rot upright + its steerer).
 
     python pipelines/train_drkf_v3.py [--recipe cpu|gpu] [--iterations N] [--no-ship]
+    python pipelines/train_drkf_v3.py --recipe gpu            # one CUDA GPU, 10 minutes in all
 
 1. Teacher targets (``train.teacher``, ``turns=1``): ALIKED-n16rot's own upright score map,
    keypoints and descriptors of every training photo at each teacher scale, stored once in
@@ -18,6 +19,11 @@
    from the shipped ``drkf-v3`` weights instead of v2: a warm restart (a new cosine schedule of
    ``--iterations`` more steps from ``--lr``) in ``runs/v3/drkf-v3-from-<step>``, its steps
    counted on from the shipped step in the curve and the model card.
+5. ``--recipe gpu`` (for users with one CUDA GPU; the project never depends on it): the
+   teacher's targets are made on the GPU (minutes for the 201 photos), then the student trains
+   in bfloat16 autocast on batches made ahead by worker processes, its schedule's length fitted
+   after 20 timed iterations to what is left of ``--minutes`` (10), the final validation and
+   ship included. Re-running resumes the schedule it fitted.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import json
 import os
 import shutil
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -45,8 +52,11 @@ RECIPES = {
     "cpu": dict(iterations=3000, batch_size=8, crop=224, threads=2, teacher_scales=[1.0, 0.6],
                 base_scale=[0.6, 1.0], scale_range=[0.75, 1.4]),
     "gpu": dict(iterations=40000, batch_size=32, crop=256, threads=8, teacher_scales=[1.0, 0.6],
-                base_scale=[0.4, 1.0], scale_range=[0.6, 1.5]),
+                base_scale=[0.4, 1.0], scale_range=[0.6, 1.5], amp=True, loader_workers=10,
+                checkpoint_every=1000, minutes=10.0),
 }
+# kept for the last validation and ship of a time-limited run (held-out photos on the CPU)
+FINAL_RESERVE_S = 60.0
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -66,12 +76,14 @@ class Shipper:
         self.run_dir, self.val, self.recipe, self.ship = run_dir, val_images, recipe, ship
         self.args, self.start, self.init = args, start, init
         self.steerer = resolve(STEERER)
+        self.last: dict = {}  # the metrics of the last checkpoint
 
     def __call__(self, model, step: int) -> None:
         step += self.start  # a continued run counts on from the weights it started from
         torch.set_num_threads(self.recipe["threads"])
         metrics = held_out_metrics(model, self.val, steerer=self.steerer)
         print(f"[{NAME}] step {step}: held-out keypoint {describe(metrics)}", flush=True)
+        self.last = metrics
         curve = self.run_dir / "curve.csv"
         new = not curve.exists()
         with open(curve, "a", newline="") as f:
@@ -167,22 +179,37 @@ def main() -> None:
     p.add_argument("--recipe", choices=list(RECIPES), default="cpu")
     p.add_argument("--iterations", type=int, help="total iterations (default: the recipe's)")
     p.add_argument("--output", type=Path, default=Path("runs/v3"))
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", help="cpu, cuda, cuda:N (default: cuda for --recipe gpu, else cpu)")
+    p.add_argument("--minutes", type=float,
+                   help="time budget of the whole run, targets included (default: the recipe's; gpu: 10)")
     p.add_argument("--threads", type=int, help="CPU threads (default: the recipe's)")
     p.add_argument("--no-ship", dest="ship", action="store_false", help="validate, but never ship")
     p.add_argument("--from-shipped", action="store_true",
                    help="continue from the shipped drkf-v3 weights (a warm restart of --iterations more steps)")
     p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3; 5e-4 with --from-shipped)")
     args = p.parse_args()
+    t0 = time.time()
     recipe = dict(RECIPES[args.recipe])
     recipe["threads"] = args.threads or recipe["threads"]
     recipe["iterations"] = args.iterations or recipe["iterations"]
+    recipe["minutes"] = args.minutes if args.minutes is not None else recipe.get("minutes")
+    args.device = args.device or ("cuda" if args.recipe == "gpu" else "cpu")
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        sys.exit(f"--recipe {args.recipe} --device {args.device}: no CUDA GPU here; "
+                 "the cpu recipe is the one for this machine (or --device cpu)")
     train_images, val_images, _, store = prepare(args.output, recipe["threads"],
                                                  recipe["teacher_scales"], args.device, turns=1)
 
     common = {k: recipe[k] for k in ("batch_size", "crop", "threads", "teacher_scales",
                                      "base_scale", "scale_range", "iterations")}
     common["device"] = args.device
+    common.update({k: recipe[k] for k in ("amp", "loader_workers", "checkpoint_every") if k in recipe})
+    if recipe["minutes"]:
+        left = recipe["minutes"] * 60 - (time.time() - t0) - FINAL_RESERVE_S
+        if left <= 0:
+            sys.exit(f"--minutes {recipe['minutes']:g}: the teacher targets took it all; run again "
+                     "(they are kept) or give more minutes")
+        common["time_limit_s"] = left
     init, start, label, run = WEIGHTS_DIR / "drkf.pt", 0, "drkf (v2)", NAME
     if args.from_shipped:
         run, init, start, label = continue_from_shipped(args.output, recipe["iterations"])
@@ -192,8 +219,10 @@ def main() -> None:
     shipper = Shipper(args.output / run, val_images, recipe, args, args.ship, start=start, init=label)
     weights = run_stage(run, "drkf-peer", args.output, common, train_images,
                         on_checkpoint=shipper, **student)
-    final = held_out_metrics(load_model(str(weights)), val_images, steerer=shipper.steerer)
-    print(f"{NAME} final held-out keypoint {describe(final)} (shipped: rotated MMA@3 {shipped_score():.3f})")
+    # the last checkpoint was validated just now, unless the run was finished before this call
+    final = shipper.last or held_out_metrics(load_model(str(weights)), val_images, steerer=shipper.steerer)
+    print(f"{NAME} final held-out keypoint {describe(final)} (shipped: rotated MMA@3 {shipped_score():.3f}); "
+          f"{time.time() - t0:.0f} s in all")
 
 
 if __name__ == "__main__":

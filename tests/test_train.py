@@ -207,3 +207,59 @@ def test_v3_continues_from_the_shipped_weights_and_resumes_that_run(tmp_path, mo
     torch.save({"step": 100}, runs / run / "checkpoint.pt")  # finished: continue from what ships now
     run2, init2, start2, _ = v3.continue_from_shipped(runs, iterations=100)
     assert (run2, start2) == ("drkf-v3-from-1550", 1550) and init2.read_bytes() == b"step 1550"
+
+
+def test_loader_workers_make_the_same_batches_as_the_loop(tmp_path):
+    """Batches made ahead by worker processes are the loop's own, step by step, so a run with
+    a loader trains on exactly the data of one without."""
+    from drkf_sfm.train.data import batch
+    from drkf_sfm.train.loop import StepBatches, batches
+
+    tr = make_trainer(tmp_path, loader_workers=1)
+    tr.step_idx = 5
+    made = batches(tr)
+    for step in (5, 6, 7):
+        ahead, own = next(made), batch(tr.data, step, tr.cfg.batch_size)
+        assert len(ahead) == len(own) and all(torch.equal(a, b) for a, b in zip(ahead, own))
+    assert len(StepBatches(tr.data, 5, 20, 2)) == 15
+
+
+def test_a_time_limited_mixed_precision_run_fits_its_schedule_and_resumes_it(tmp_path, monkeypatch):
+    """The GPU recipe's loop, on the CPU: bfloat16 autocast, batches from a worker, and the
+    schedule's length fitted to the time limit after the first iterations; a second call
+    resumes that schedule instead of the recipe's."""
+    import time as clock
+
+    from drkf_sfm.train import loop
+
+    monkeypatch.setattr(loop, "CALIBRATION_STEPS", 3)
+    cfg = TrainConfig(stage="base", output=str(tmp_path / "gpu"), iterations=100_000, batch_size=2, crop=64,
+                      threads=1, checkpoint_every=1000, amp=True, loader_workers=1, time_limit_s=4.0,
+                      desc_head="point")
+    t = clock.time()
+    train(cfg, images=tiny_images(), progress=False)
+    spent = clock.time() - t
+    rows = (tmp_path / "gpu" / "log.csv").read_text().strip().splitlines()[1:]
+    fitted = torch.load(tmp_path / "gpu" / "checkpoint.pt", weights_only=False)["config"]["iterations"]
+    assert 3 < fitted < 100_000 and len(rows) == fitted
+    # bfloat16 is emulated on most CPUs (about 1 s an iteration here): loose, the fit's
+    # arithmetic is checked exactly below
+    assert spent < 60, spent
+    assert all(np.isfinite(float(r.split(",")[-1])) for r in rows)
+    again = TrainConfig(**{**cfg.__dict__, "iterations": 100_000})
+    train(again, images=tiny_images(), progress=False)
+    assert len((tmp_path / "gpu" / "log.csv").read_text().strip().splitlines()) == fitted + 1
+
+
+def test_fit_iterations_never_exceeds_the_recipe():
+    from drkf_sfm.train.loop import fit_iterations
+
+    cfg = TrainConfig(iterations=1000)
+    assert fit_iterations(cfg, 0.1, 20, 50.0) == 20 + int(loop_safety() * 50.0 / 0.1)
+    assert fit_iterations(cfg, 0.001, 20, 1e6) == 1000
+    assert fit_iterations(cfg, 10.0, 20, -5.0) == 21
+
+
+def loop_safety() -> float:
+    from drkf_sfm.train.loop import TIME_SAFETY
+    return TIME_SAFETY

@@ -1,7 +1,9 @@
 """The training loop for the four stages: base, rkf, dbase (distilled base) and drkf.
 
 Checkpoints hold model, optimizer and step; data is a pure function of (seed, step), so a
-resumed run continues exactly as an uninterrupted one would.
+resumed run continues exactly as an uninterrupted one would, and worker processes can make
+the batches ahead (``loader_workers``) without changing them. ``time_limit_s`` fits the
+schedule's length to a time budget after timing the first iterations (the GPU recipe).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+import torch.utils.data
 from tqdm import tqdm
 
 from ..atomic import atomic_path
@@ -74,6 +77,16 @@ class TrainConfig:
     init: str = ""  # optional weights to start from
     checkpoint_every: int = 250
     max_side: int = 1200
+    amp: bool = False  # bfloat16 autocast of the forward pass and losses (no loss scaling needed)
+    loader_workers: int = 0  # processes making batches ahead; 0: in the training loop
+    time_limit_s: float = 0.0  # > 0: ``iterations`` shrinks to what fits (see ``fit_iterations``)
+
+
+# the iterations timed before a time-limited run fixes its schedule's length
+CALIBRATION_STEPS = 20
+# the share of the time left that the fitted schedule plans to use: checkpoints and their
+# validation are not in the timed iterations
+TIME_SAFETY = 0.85
 
 
 def _device(name: str) -> torch.device:
@@ -154,12 +167,34 @@ class Trainer:
         warm = min(1.0, (step + 1) / 100)  # short warm-up: BN statistics settle first
         return warm * 0.5 * (1 + math.cos(math.pi * min(step, self.cfg.iterations) / self.cfg.iterations))
 
-    def losses(self, step: int) -> dict[str, torch.Tensor]:
-        items = [t.to(self.device) for t in batch(self.data, step, self.cfg.batch_size)]
+    def _dense(self, net: torch.nn.Module, images: torch.Tensor) -> dict:
+        """``net.dense(images)``; with ``amp`` the network runs in bfloat16 autocast and hands
+        back float32 maps and descriptors, so the losses (InfoNCE logits, softmaxes) stay float32."""
+        if not self.cfg.amp:
+            return net.dense(images)
+
+        def autocast():
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
+        with autocast():
+            out = net.dense(images)
+        full = {k: v.float() if torch.is_tensor(v) else v for k, v in out.items()}
+        if "describe" in out:
+            def describe(xy: torch.Tensor, fn=out["describe"]) -> torch.Tensor:
+                with autocast():
+                    return fn(xy).float()
+            full["describe"] = describe
+        return full
+
+    def losses(self, step: int, items: list[torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """The loss terms of ``step``'s batch (``items``: that batch, made ahead by a loader)."""
+        if items is None:
+            items = batch(self.data, step, self.cfg.batch_size)
+        items = [t.to(self.device, non_blocking=True) for t in items]
         if self.distilled == "peer":
             return self._peer_losses(*items)
         img0, img1, H, m0, m1, c0, c1 = items
-        both = self.model.dense(torch.cat([img0, img1]))
+        both = self._dense(self.model, torch.cat([img0, img1]))
         b = img0.shape[0]
         out0 = {k: v[:b] for k, v in both.items() if k != "describe"}
         out1 = {k: v[b:] for k, v in both.items() if k != "describe"}
@@ -177,7 +212,7 @@ class Trainer:
             terms["loc"] = self.cfg.w_loc * localization_loss(out0, out1, H, m0, m1)
         if self.teacher is not None:
             with torch.no_grad():
-                t = self.teacher.dense(torch.cat([img0, img1]))
+                t = self._dense(self.teacher, torch.cat([img0, img1]))
             d, s = distillation_loss(both, t, self.cfg.lambda1)
             terms["dis_desc"], terms["dis_score"] = self.cfg.lambda2 * d, self.cfg.lambda2 * s
         terms["total"] = sum(terms.values())
@@ -191,7 +226,7 @@ class Trainer:
         step with view 1."""
         cfg = self.cfg
         # one pass per view: each output's ``describe`` then covers exactly its own batch
-        out0, out1 = self.model.dense(img0), self.model.dense(img1)
+        out0, out1 = self._dense(self.model, img0), self._dense(self.model, img1)
         steer = None
         if self.steerer is not None:
             steer = self._steer[(turn1 - turn0) % self.steerer.order]
@@ -210,9 +245,10 @@ class Trainer:
         terms["total"] = sum(terms.values())
         return terms
 
-    def step(self) -> dict[str, float]:
+    def step(self, items: list[torch.Tensor] | None = None) -> dict[str, float]:
+        """One optimisation step on the batch of ``step_idx`` (``items``, if made ahead)."""
         self.model.train()
-        terms = self.losses(self.step_idx)
+        terms = self.losses(self.step_idx, items)
         self.opt.zero_grad(set_to_none=True)
         terms["total"].backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), 5.0)
@@ -230,6 +266,41 @@ class Trainer:
         self.opt.load_state_dict(state["opt"])
         self.sched.load_state_dict(state["sched"])
         self.step_idx = state["step"]
+
+
+class StepBatches(torch.utils.data.Dataset):
+    """The batches of steps ``start .. end-1`` in order, for a ``DataLoader`` with workers:
+    each is ``batch(data, step, batch_size)``, so a loader changes when, not what."""
+
+    def __init__(self, data, start: int, end: int, batch_size: int):
+        self.data, self.start, self.end, self.batch_size = data, start, end, batch_size
+
+    def __len__(self) -> int:
+        return max(0, self.end - self.start)
+
+    def __getitem__(self, i: int) -> list[torch.Tensor]:
+        return batch(self.data, self.start + i, self.batch_size)
+
+
+def batches(trainer: Trainer):
+    """The batches from ``trainer.step_idx`` on: made ahead by ``loader_workers`` processes,
+    or ``None`` each (the trainer makes its own)."""
+    cfg = trainer.cfg
+    if cfg.loader_workers <= 0:
+        while True:
+            yield None
+    loader = torch.utils.data.DataLoader(
+        StepBatches(trainer.data, trainer.step_idx, cfg.iterations, cfg.batch_size), batch_size=None,
+        shuffle=False, num_workers=cfg.loader_workers, pin_memory=trainer.device.type == "cuda",
+        prefetch_factor=4)
+    yield from loader
+
+
+def fit_iterations(cfg: TrainConfig, seconds_per_step: float, steps_done: int, seconds_left: float) -> int:
+    """The schedule's length that fits ``seconds_left`` of a time-limited run at the timed
+    speed (``TIME_SAFETY`` of it), never more than the recipe's ``iterations``."""
+    more = int(TIME_SAFETY * max(0.0, seconds_left) / max(seconds_per_step, 1e-6))
+    return max(steps_done + 1, min(cfg.iterations, steps_done + more))
 
 
 def _save_checkpoint(trainer: Trainer, path: Path) -> None:
@@ -286,16 +357,31 @@ def train(cfg: TrainConfig, images=None, progress: bool = True, on_checkpoint=No
     trainer = Trainer(cfg, images)
     ckpt, log = out / "checkpoint.pt", out / "log.csv"
     if ckpt.exists():
-        trainer.load_state(torch.load(ckpt, map_location=trainer.device, weights_only=False))
+        state = torch.load(ckpt, map_location=trainer.device, weights_only=False)
+        trainer.load_state(state)
+        if cfg.time_limit_s > 0 and state["config"].get("time_limit_s", 0) > 0:
+            cfg.iterations = state["config"]["iterations"]  # the schedule it fitted to its time
         print(f"resuming {cfg.stage} from step {trainer.step_idx}")
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
     t_start = time.time()
     fields = None
+    # a resumed time-limited run keeps the schedule it fitted (its checkpoint's iterations)
+    calibrate = cfg.time_limit_s > 0 and trainer.step_idx == 0
     bar = tqdm(total=cfg.iterations, initial=trainer.step_idx, desc=f"train {cfg.stage}", disable=not progress)
+    made = batches(trainer)
     try:
         while trainer.step_idx < cfg.iterations:
-            terms = trainer.step()
+            terms = trainer.step(next(made))
             bar.update(1)
+            if calibrate and trainer.step_idx == CALIBRATION_STEPS:
+                calibrate = False
+                spent = time.time() - t_start
+                cfg.iterations = fit_iterations(cfg, spent / CALIBRATION_STEPS, trainer.step_idx,
+                                                cfg.time_limit_s - spent)
+                bar.total = cfg.iterations
+                bar.refresh()
+                tqdm.write(f"[train {cfg.stage}] {spent / CALIBRATION_STEPS:.3f} s an iteration: "
+                           f"{cfg.iterations} iterations fit {cfg.time_limit_s:.0f} s")
             bar.set_postfix(loss=f"{terms['total']:.3f}")
             row = {"step": trainer.step_idx, "time": round(time.time() - t_start, 2), **terms}
             if fields is None:

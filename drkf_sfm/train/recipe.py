@@ -46,8 +46,10 @@ def run_stage(name: str, stage: str, root: Path, common: dict, images, on_checkp
     done, ckpt = root / name / "model.pt", root / name / "checkpoint.pt"
     if ckpt.exists():
         state = torch.load(ckpt, weights_only=False)
-        run_only = ("output", "threads", "device", "checkpoint_every")
+        run_only = ("output", "threads", "device", "checkpoint_every", "amp", "loader_workers", "time_limit_s")
         then = {**asdict(TrainConfig()), **state["config"]}
+        if cfg.time_limit_s > 0 and then["time_limit_s"] > 0:
+            cfg.iterations = then["iterations"]  # the schedule that run fitted to its time
         now = asdict(cfg)
         changed = sorted(k for k in now if k not in run_only and then.get(k) != now[k])
         if changed:
