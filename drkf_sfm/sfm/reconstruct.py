@@ -196,7 +196,10 @@ class _Run:
                      *([self.conf.mapper] if self.conf.mapper != "incremental" else []),
                      *(["hold_focal"] if self.conf.hold_focal else []),
                      *([f"readout={self.conf.rolling_shutter_readout}"]
-                       if self.conf.rolling_shutter_readout else []))
+                       if self.conf.rolling_shutter_readout else []),
+                     # a limit given by hand maps again (e.g. after one was reached on a busy machine)
+                     *([f"time_limit={self.conf.map_time_limit}"]
+                       if self.conf.map_time_limit is not None else []))
         skip = self.stages.done("map", key)
         if not skip:
             self.stages.forget("map")

@@ -130,7 +130,8 @@ def decide(report: Mapping[str, Any], sigma_h: float, nadir_block: bool) -> dict
     limit = report.get("map_time_limit") or {}
     if limit.get("reached"):
         reasons.append((RANK[SUSPECT], f"mapping stopped at its time limit ({limit['limit_s']:.0f} s): "
-                        "the model is what was built by then"))
+                        "the model is what was built by then (a busy or slow machine reaches it sooner: "
+                        "run again with --map-time-limit SECONDS, or 0 for none)"))
         worst = max(worst, SUSPECT, key=RANK.__getitem__)
     # the checks that failed come first: the report's first line is why the verdict is what it is
     reasons = [r for _, r in sorted(reasons, key=lambda r: -r[0])]
