@@ -13,6 +13,7 @@ its image folder) the pose errors against the truth (``pipelines/bench_subsets.p
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -84,11 +85,12 @@ def pycolmap_sift(images: Path, work: Path, truth: Truth | None = None) -> dict[
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
     db.unlink(missing_ok=True)
+    t = time.time()
     pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.PER_FOLDER,
                               device=pycolmap.Device.cpu)
     pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-    return _model_row(list(pycolmap.incremental_mapping(db, images, work / "sparse").values()),
-                      truth)
+    models = list(pycolmap.incremental_mapping(db, images, work / "sparse").values())
+    return {**_model_row(models, truth), "wall_s": round(time.time() - t, 1)}
 
 
 def ours(images: Path, output: Path, truth: Truth | None = None, **settings: Any
@@ -102,6 +104,14 @@ def ours(images: Path, output: Path, truth: Truth | None = None, **settings: Any
     if models.is_dir():
         row["models"] = sum(1 for d in models.iterdir() if d.is_dir())
     row["camera_model"] = report.get("camera_model", {}).get("kept")
+    verdict = report.get("verdict") or {}
+    row["verdict"] = verdict.get("verdict")
+    row["first_reason"] = (verdict.get("reasons") or [""])[0]
+    gps = ((report.get("gps_residuals") or {}).get("horizontal_m") or {}).get("median")
+    row["gps_h_median_m"] = round(gps, 2) if gps is not None else None
+    # the map stage (every pass and rung) and the lens refinement, timed apart in the report
+    timings = report.get("timings_s") or {}
+    row["map_s"] = round(sum(timings.get(k) or 0.0 for k in ("map", "camera_model")), 1)
     return row
 
 
@@ -117,6 +127,10 @@ def run_subset(image_dir: Path, n: int, work: Path, side: int | None = None,
             "sift": pycolmap_sift(images, work / "colmap", truth)}
 
 
+def _metres(x: float | None) -> str:
+    return "-" if x is None else f"{x:.1f} m"
+
+
 def markdown(rows: Sequence[dict[str, Any]]) -> str:
     """The side-by-side table of ``run_subset`` rows (each with a ``survey`` key)."""
     lines = ["| survey | photos | ours: registered / models mapped | pycolmap SIFT: registered / "
@@ -127,6 +141,10 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     if truth:
         lines[0] += " pose error vs truth, median m / deg: ours; SIFT |"
         lines[1] += "---|"
+    timed = any("map_s" in r["ours"] and "wall_s" in r["sift"] for r in rows)
+    if timed:
+        lines[0] += " verdict (GPS h median) | map s (lens included) / pycolmap SIFT s |"
+        lines[1] += "---|---|"
     pose = lambda d: (f"{d['position_median_m']:.3f} / {d['rotation_median_deg']:.3f}"  # noqa: E731
                       if "position_median_m" in d else "-")
     for r in rows:
@@ -135,5 +153,8 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
         lines.append(f"| {r['survey']} | {r['n']} | {o['registered']} / {o['models']} | "
                      f"{s['registered']} / {s['models']} | {o['points']:,}, {err(o)} | "
                      f"{s['points']:,}, {err(s)} | {o.get('camera_model') or '-'} |"
-                     + (f" {pose(o)}; {pose(s)} |" if truth else ""))
+                     + (f" {pose(o)}; {pose(s)} |" if truth else "")
+                     + (f" {o.get('verdict') or '-'} ({_metres(o.get('gps_h_median_m'))}) | {o['map_s']:.0f} / {s['wall_s']:.0f} = "
+                        f"{o['map_s'] / max(s['wall_s'], 1e-9):.2f}x |" if timed and "map_s" in o else
+                        " - | - |" if timed else ""))
     return "\n".join(lines)
