@@ -326,3 +326,23 @@ def test_a_wrong_prior_is_left_alone_where_the_images_tell_the_focal():
     assert decision["kept"] == "mapped" and kept is rec
     assert decision["error_at_prior_px"] > 1.5 * decision["error_mapped_px"] + 0.01
     assert rec.cameras[1].mean_focal_length() == pytest.approx(500.0)
+
+
+def test_a_diverged_pose_adjustment_is_not_the_reference(flat_block, monkeypatch):
+    """When adjusting poses and points ends far above the error as mapped (a point pushed onto
+    a camera's plane: 1e150 px on a real 12-photo block), the lens trials are judged against
+    the model as mapped and the report says so, instead of printing that error."""
+    rec, _ = flat_block
+    as_mapped = rec.compute_mean_reprojection_error()
+
+    def diverge(r):
+        centre = next(iter(r.images.values())).projection_center()
+        for pid in list(r.point3D_ids())[:50]:
+            r.points3D[pid].xyz = centre + [1e-9, 0, 0]
+        r.update_point_3d_errors()
+
+    monkeypatch.setattr(camera_model, "adjust_poses", diverge)
+    kept, decision = camera_model.refine(rec, focal_held=True)
+    assert "diverged" in decision["poses_adjustment"]
+    assert decision["reprojection_error_px"]["PINHOLE"] == round(as_mapped, 4)
+    assert "e+" not in decision["reason"] and kept.num_reg_images() == rec.num_reg_images()

@@ -17,6 +17,7 @@ are freed and kept under the same rules.
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -112,6 +113,11 @@ def _options(function_tolerance: float) -> pycolmap.BundleAdjustmentOptions:
     return opts
 
 
+# an adjustment of poses and points that ends above this many times the error it started from
+# has diverged (it can only lower the squared error it minimises, up to robust-loss effects)
+DIVERGED_FACTOR = 2.0
+
+
 def adjust_poses(rec: pycolmap.Reconstruction) -> None:
     """Bundle-adjust poses and points of ``rec`` in place, every camera as it is: the model as
     mapped, adjusted as a whole (a hierarchical merge never was), so that the lens trial is
@@ -193,9 +199,17 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
                               f"constrain {model}'s lens terms (needs {MIN_IMAGES} and {MIN_POINTS})")
         return rec, decision
     as_mapped = rec.compute_mean_reprojection_error()
-    rec = pycolmap.Reconstruction(rec)
-    adjust_poses(rec)
-    before = rec.compute_mean_reprojection_error()
+    adjusted = pycolmap.Reconstruction(rec)
+    adjust_poses(adjusted)
+    before = adjusted.compute_mean_reprojection_error()
+    if not math.isfinite(before) or before > DIVERGED_FACTOR * as_mapped:
+        # seen on a 12-photo block: a point pushed to a camera's plane, 1e150 px mean error;
+        # the model as mapped is the reference then
+        decision["poses_adjustment"] = (f"diverged ({before:.3g} px against {as_mapped:.3f} "
+                                        "as mapped): the model as mapped is the reference")
+        before, rec = as_mapped, pycolmap.Reconstruction(rec)
+    else:
+        rec = adjusted
     decision.update(as_mapped_px=round(as_mapped, 4),
                     reprojection_error_px={mapped: round(before, 4)})
     trial, why = _lens_trial(rec, model, before, model, focal_held, decision)
