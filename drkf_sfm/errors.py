@@ -3,3 +3,8 @@
 
 class UserError(Exception):
     """Bad input or options (missing folder, unwritable output, wrong conf...)."""
+
+
+class NotBuildable(Exception):
+    """The model does not allow an output (e.g. no photo looks at the ground of a broken
+    model): logged as one line, the other outputs go on."""

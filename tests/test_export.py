@@ -388,6 +388,24 @@ def test_a_failing_export_does_not_lose_the_run(out, tmp_path, monkeypatch, capl
 
 
 @needs_data
+def test_an_output_a_broken_model_does_not_allow_is_one_line(out, tmp_path, monkeypatch, caplog):
+    """A tilted or upside-down model has no photo looking at the ground: the surface model is
+    skipped with its reason on one line (no traceback), the other outputs are written."""
+    from drkf_sfm.errors import NotBuildable
+
+    copy = copy_outputs(out, tmp_path / "o")
+
+    def no_ground(*args, **kwargs):
+        raise NotBuildable("no photo looks at the ground")
+
+    monkeypatch.setattr(export.dsm, "build", no_ground)
+    with caplog.at_level("INFO"):
+        written = export.write_all(copy, ortho=True)
+    assert "orthophoto.tif" not in [p.name for p in written] and "report.html" in [p.name for p in written]
+    assert "no photo looks at the ground" in caplog.text and "Traceback" not in caplog.text
+
+
+@needs_data
 def test_a_fix_without_altitude_gets_georefs_fill(out, caliterra_recon, monkeypatch):
     real = exif.read_gps
 

@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from .. import atomic
-from ..errors import UserError
+from ..errors import NotBuildable, UserError
 
 logger = logging.getLogger(__name__)
 
@@ -44,8 +44,9 @@ def _size(path: Path) -> int:
 
 
 def _log_failure(what: str, e: Exception) -> None:
-    # a user's mistake (UserError) is one line; anything else is a bug: keep its traceback
-    if isinstance(e, UserError):
+    # a user's mistake, or an output the model does not allow, is one line; anything else is
+    # a bug: keep its traceback
+    if isinstance(e, (UserError, NotBuildable)):
         logger.error("[export] %s: %s", what, e)
     else:
         logger.exception("[export] %s", what)

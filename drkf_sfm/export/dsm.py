@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import NotBuildable
 from .survey import Survey, point_arrays
 
 logger = logging.getLogger(__name__)
@@ -137,11 +138,11 @@ def build(survey: Survey, gsd: float) -> Surface:
         keep = np.ones(len(pts["xyz"]), bool)
     xyz_enu = pts["xyz"][keep]
     if len(xyz_enu) < 3:
-        raise ValueError("too few 3D points for a surface model")
+        raise NotBuildable("too few 3D points for a surface model")
     ground_z = float(np.median(xyz_enu[:, 2]))
     prints = footprints(survey, ground_z)
     if not prints:
-        raise ValueError("no photo looks at the ground")
+        raise NotBuildable("no photo looks at the ground")
     xyz = survey.frame.enu_to_map(xyz_enu)
     corners = np.concatenate(list(prints.values()))
     west, south = corners.min(0)

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ..errors import NotBuildable
 from ..grid import interp_matrix, upsample
 from .dsm import Surface, footprints
 from .survey import Survey
@@ -44,7 +45,7 @@ def survey_gsd(survey: Survey, ground_z: float) -> float:
             for im in rec.images.values() if im.has_pose]
     vals = [v for v in vals if v > 0]
     if not vals:
-        raise ValueError("no camera is above the ground")
+        raise NotBuildable("no camera is above the ground")
     return float(np.median(vals))
 
 
