@@ -60,6 +60,14 @@ def test_method_records_first_folder_wins_and_order(tmp_path):
     assert list(bev.method_records([a, b], ["x", "w"])) == ["x", "w"]
 
 
+def test_a_method_spec_is_found_under_its_file_name(tmp_path):
+    """bev-eval writes ``drkf-v3+mutual-nn-steered-subset@ratio=0.9`` as a file-safe name; the
+    tables take the spec as it was given on the command line."""
+    spec = "drkf-v3+mutual-nn-steered-subset@ratio=0.9"
+    (tmp_path / "pairs-drkf-v3_mutual-nn-steered-subset_ratio_0.9.json").write_text(json.dumps([_rec(0.0, 0.0)]))
+    assert list(bev.method_records([tmp_path], [spec])) == [spec]
+
+
 def test_turn_and_ranges_table(tmp_path):
     turn = tables.turn_deg
     assert (turn(350.0), turn(190.0), turn(0.0)) == (10.0, 170.0, 0.0)

@@ -101,10 +101,11 @@ def method_records(folders: Sequence[str | Path], methods: Sequence[str] | None 
             if name not in found:
                 found[name] = json.loads(path.read_text())
     names = list(methods) if methods else sorted(found)
-    missing = [n for n in names if n not in found]
+    # a method spec is found under its file-safe name (FEATURES+MATCHER -> FEATURES_MATCHER)
+    missing = [n for n in names if n not in found and safe_name(n) not in found]
     if missing:
-        raise UserError(f"no pairs-{missing[0]}.json in {', '.join(map(str, folders))}")
-    return {n: found[n] for n in names}
+        raise UserError(f"no pairs-{safe_name(missing[0])}.json in {', '.join(map(str, folders))}")
+    return {n: found[n] if n in found else found[safe_name(n)] for n in names}
 
 
 class PairCache:
