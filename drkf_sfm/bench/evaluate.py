@@ -122,20 +122,11 @@ def split_method(spec: str) -> tuple[str, str | None]:
     return features, matcher or None
 
 
-def matcher_settings(conf: str) -> tuple[str, dict[str, float | str]]:
-    """``CONF@key=value@...`` -> (conf name, settings), e.g. ``mutual-nn-steered-subset@ratio=0.9``:
-    a named conf with some settings changed, for benchmarks that compare them."""
-    name, *pairs = conf.split("@")
-    settings: dict[str, float | str] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise UserError(f"matcher setting {pair!r} in {conf!r}: write it as key=value, e.g. ratio=0.9")
-        try:
-            settings[key] = float(value)
-        except ValueError:
-            settings[key] = value
-    return name, settings
+def matcher_settings(conf: str) -> tuple[str, dict]:
+    """``CONF@key=value@...`` -> (conf name, settings) (``matching.confs.parse_name``)."""
+    from ..matching.confs import parse_name
+
+    return parse_name(conf)
 
 
 def method_matcher(spec: str, default: Matcher) -> Matcher:
@@ -147,8 +138,7 @@ def method_matcher(spec: str, default: Matcher) -> Matcher:
         return default
     from ..matching import confs as match_confs
 
-    name, settings = matcher_settings(conf)
-    full, matcher = match_confs.resolve(match_confs.make_conf(name, **settings))
+    full, matcher = match_confs.resolve(conf)
     full, matcher = match_confs.bind_features(full, matcher, {"model": {"name": features}})
     return matcher
 

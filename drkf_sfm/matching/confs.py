@@ -56,10 +56,28 @@ def make_conf(name: str = DEFAULT, **settings: Any) -> dict:
     return {"output": output_name(matcher), "model": {"name": matcher.name, **matcher.conf}}
 
 
+def parse_name(conf: str) -> tuple[str, dict[str, Any]]:
+    """``NAME@key=value@...`` -> (conf name, settings), e.g. ``mutual-nn-steered-subset@ratio=0.85``:
+    a named conf with some settings changed (numbers where they parse as one)."""
+    name, *pairs = conf.split("@")
+    settings: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise UserError(f"matcher setting {pair!r} in {conf!r}: write it as key=value, e.g. ratio=0.9")
+        try:
+            settings[key] = float(value)
+        except ValueError:
+            settings[key] = value
+    return name, settings
+
+
 def resolve(conf: str | Mapping[str, Any] | None) -> tuple[dict, BaseMatcher]:
-    """(full conf, matcher) for a conf name or dict; a dict's ``output`` is kept if given."""
+    """(full conf, matcher) for a conf name (``NAME@key=value`` changes its settings, see
+    ``parse_name``) or dict; a dict's ``output`` is kept if given."""
     if conf is None or isinstance(conf, str):
-        conf = make_conf(conf or DEFAULT)
+        name, settings = parse_name(conf or DEFAULT)
+        conf = make_conf(name, **settings)
     if not isinstance(conf, Mapping) or not isinstance(conf.get("model"), Mapping):
         raise UserError(f"a matcher conf is a name or a dict with a 'model' section, not {conf!r}")
     matcher = load_matcher(conf["model"])
