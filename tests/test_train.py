@@ -213,7 +213,7 @@ def test_loader_workers_make_the_same_batches_as_the_loop(tmp_path):
     """Batches made ahead by worker processes are the loop's own, step by step, so a run with
     a loader trains on exactly the data of one without."""
     from drkf_sfm.train.data import batch
-    from drkf_sfm.train.loop import StepBatches, batches
+    from drkf_sfm.train.budget import StepBatches, batches
 
     tr = make_trainer(tmp_path, loader_workers=1)
     tr.step_idx = 5
@@ -230,9 +230,9 @@ def test_a_time_limited_mixed_precision_run_fits_its_schedule_and_resumes_it(tmp
     resumes that schedule instead of the recipe's."""
     import time as clock
 
-    from drkf_sfm.train import loop
+    from drkf_sfm.train import budget
 
-    monkeypatch.setattr(loop, "CALIBRATION_STEPS", 3)
+    monkeypatch.setattr(budget, "CALIBRATION_STEPS", 3)
     cfg = TrainConfig(stage="base", output=str(tmp_path / "gpu"), iterations=100_000, batch_size=2, crop=64,
                       threads=1, checkpoint_every=1000, amp=True, loader_workers=1, time_limit_s=4.0,
                       desc_head="point")
@@ -252,7 +252,7 @@ def test_a_time_limited_mixed_precision_run_fits_its_schedule_and_resumes_it(tmp
 
 
 def test_fit_iterations_never_exceeds_the_recipe():
-    from drkf_sfm.train.loop import fit_iterations
+    from drkf_sfm.train.budget import fit_iterations
 
     cfg = TrainConfig(iterations=1000)
     assert fit_iterations(cfg, 0.1, 20, 50.0) == 20 + int(loop_safety() * 50.0 / 0.1)
@@ -261,5 +261,5 @@ def test_fit_iterations_never_exceeds_the_recipe():
 
 
 def loop_safety() -> float:
-    from drkf_sfm.train.loop import TIME_SAFETY
+    from drkf_sfm.train.budget import TIME_SAFETY
     return TIME_SAFETY

@@ -3,7 +3,8 @@
 Checkpoints hold model, optimizer and step; data is a pure function of (seed, step), so a
 resumed run continues exactly as an uninterrupted one would, and worker processes can make
 the batches ahead (``loader_workers``) without changing them. ``time_limit_s`` fits the
-schedule's length to a time budget after timing the first iterations (the GPU recipe).
+schedule's length to a time budget after timing the first iterations (the GPU recipe;
+``budget``).
 """
 
 from __future__ import annotations
@@ -16,11 +17,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
-import torch.utils.data
 from tqdm import tqdm
 
 from ..atomic import atomic_path
 from ..models import MOFA, RKFConv2d, build_model, load_model, save_model
+from . import budget
 from .data import HomographyPairs, batch, default_train_dirs, load_images
 from .distill_data import DistillPairs
 from .losses import (descriptor_loss, detector_bce, detector_losses, distillation_loss, keypoint_map,
@@ -81,12 +82,6 @@ class TrainConfig:
     loader_workers: int = 0  # processes making batches ahead; 0: in the training loop
     time_limit_s: float = 0.0  # > 0: ``iterations`` shrinks to what fits (see ``fit_iterations``)
 
-
-# the iterations timed before a time-limited run fixes its schedule's length
-CALIBRATION_STEPS = 20
-# the share of the time left that the fitted schedule plans to use: checkpoints and their
-# validation are not in the timed iterations
-TIME_SAFETY = 0.85
 
 
 def _device(name: str) -> torch.device:
@@ -268,41 +263,6 @@ class Trainer:
         self.step_idx = state["step"]
 
 
-class StepBatches(torch.utils.data.Dataset):
-    """The batches of steps ``start .. end-1`` in order, for a ``DataLoader`` with workers:
-    each is ``batch(data, step, batch_size)``, so a loader changes when, not what."""
-
-    def __init__(self, data, start: int, end: int, batch_size: int):
-        self.data, self.start, self.end, self.batch_size = data, start, end, batch_size
-
-    def __len__(self) -> int:
-        return max(0, self.end - self.start)
-
-    def __getitem__(self, i: int) -> list[torch.Tensor]:
-        return batch(self.data, self.start + i, self.batch_size)
-
-
-def batches(trainer: Trainer):
-    """The batches from ``trainer.step_idx`` on: made ahead by ``loader_workers`` processes,
-    or ``None`` each (the trainer makes its own)."""
-    cfg = trainer.cfg
-    if cfg.loader_workers <= 0:
-        while True:
-            yield None
-    loader = torch.utils.data.DataLoader(
-        StepBatches(trainer.data, trainer.step_idx, cfg.iterations, cfg.batch_size), batch_size=None,
-        shuffle=False, num_workers=cfg.loader_workers, pin_memory=trainer.device.type == "cuda",
-        prefetch_factor=4)
-    yield from loader
-
-
-def fit_iterations(cfg: TrainConfig, seconds_per_step: float, steps_done: int, seconds_left: float) -> int:
-    """The schedule's length that fits ``seconds_left`` of a time-limited run at the timed
-    speed (``TIME_SAFETY`` of it), never more than the recipe's ``iterations``."""
-    more = int(TIME_SAFETY * max(0.0, seconds_left) / max(seconds_per_step, 1e-6))
-    return max(steps_done + 1, min(cfg.iterations, steps_done + more))
-
-
 def _save_checkpoint(trainer: Trainer, path: Path) -> None:
     with atomic_path(path) as tmp:
         torch.save(trainer.state(), tmp)
@@ -368,19 +328,19 @@ def train(cfg: TrainConfig, images=None, progress: bool = True, on_checkpoint=No
     # a resumed time-limited run keeps the schedule it fitted (its checkpoint's iterations)
     calibrate = cfg.time_limit_s > 0 and trainer.step_idx == 0
     bar = tqdm(total=cfg.iterations, initial=trainer.step_idx, desc=f"train {cfg.stage}", disable=not progress)
-    made = batches(trainer)
+    made = budget.batches(trainer)
     try:
         while trainer.step_idx < cfg.iterations:
             terms = trainer.step(next(made))
             bar.update(1)
-            if calibrate and trainer.step_idx == CALIBRATION_STEPS:
+            if calibrate and trainer.step_idx == budget.CALIBRATION_STEPS:
                 calibrate = False
                 spent = time.time() - t_start
-                cfg.iterations = fit_iterations(cfg, spent / CALIBRATION_STEPS, trainer.step_idx,
+                cfg.iterations = budget.fit_iterations(cfg, spent / budget.CALIBRATION_STEPS, trainer.step_idx,
                                                 cfg.time_limit_s - spent)
                 bar.total = cfg.iterations
                 bar.refresh()
-                tqdm.write(f"[train {cfg.stage}] {spent / CALIBRATION_STEPS:.3f} s an iteration: "
+                tqdm.write(f"[train {cfg.stage}] {spent / budget.CALIBRATION_STEPS:.3f} s an iteration: "
                            f"{cfg.iterations} iterations fit {cfg.time_limit_s:.0f} s")
             bar.set_postfix(loss=f"{terms['total']:.3f}")
             row = {"step": trainer.step_idx, "time": round(time.time() - t_start, 2), **terms}
