@@ -69,3 +69,18 @@ def exif_segment(jpeg: bytes) -> bytes:
     segment = exif.app1_segment(jpeg)
     assert segment, "no Exif segment"
     return segment
+
+
+def add_tracks(rec, X, observations: dict) -> None:
+    """Add to ``rec`` each point ``X[p]`` seen at least twice, ``observations[p]`` being its
+    (image id, point2D index) pairs, and link those 2D points to it (synthetic models)."""
+    import pycolmap
+
+    for p, els in observations.items():
+        if len(els) >= 2:
+            track = pycolmap.Track()
+            for i, j in els:
+                track.add_element(i, j)
+            pid = rec.add_point3D(X[p], track)
+            for i, j in els:
+                rec.image(i).set_point3D_for_point2D(j, pid)

@@ -382,14 +382,7 @@ def _fake_survey(root: Path) -> tuple[Path, callable]:
             rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
             for j, p in enumerate(ok):
                 obs.setdefault(int(p), []).append((i, j))
-        for p, els in obs.items():
-            if len(els) >= 2:
-                track = pycolmap.Track()
-                for i, j in els:
-                    track.add_element(i, j)
-                pid = rec.add_point3D(X[p], track)
-                for i, j in els:
-                    rec.image(i).set_point3D_for_point2D(j, pid)
+        add_tracks(rec, X, obs)
         out = Path(output_dir) / "sparse" / "0"
         out.mkdir(parents=True, exist_ok=True)
         rec.write(str(out))
@@ -590,7 +583,7 @@ def test_cli_registers_commands(tmp_path):
     assert main(["bev-build", str(tmp_path / "none"), "--output", str(tmp_path / "o")]) == 2
 
 
-from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
+from conftest import CALITERRA, add_tracks  # noqa: E402  (../shared beside the repository)
 
 
 @pytest.mark.slow

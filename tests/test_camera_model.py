@@ -8,7 +8,7 @@ import pytest
 
 from drkf_sfm.sfm import camera_model
 
-from conftest import copy_outputs  # noqa: E402
+from conftest import add_tracks, copy_outputs  # noqa: E402
 
 
 def _opencv(fx, fy, k1=0.0, k2=0.0, p1=0.0, p2=0.0):
@@ -294,14 +294,7 @@ def _block(focal: float, altitude: float, relief: float, tilt_deg: float,
         rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
         for j, p in enumerate(ok):
             obs.setdefault(int(p), []).append((i + 1, j))
-    for p, els in obs.items():
-        if len(els) >= 2:
-            track = pycolmap.Track()
-            for i, j in els:
-                track.add_element(i, j)
-            pid = rec.add_point3D(X[p], track)
-            for i, j in els:
-                rec.image(i).set_point3D_for_point2D(j, pid)
+    add_tracks(rec, X, obs)
     return rec
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from drkf_sfm.sfm import rolling_shutter as rs
 from drkf_sfm.sim import exif_writer
+from conftest import add_tracks  # noqa: E402
 
 W, H, F = 640, 480, 500.0
 READOUT = 0.1
@@ -85,14 +86,7 @@ def _model(rolling: bool) -> tuple[pycolmap.Reconstruction, dict[str, float]]:
         rec.add_image_with_trivial_frame(im, pose)
         for j, p in enumerate(ok):
             obs.setdefault(int(p), []).append((i, j))
-    for p, els in obs.items():
-        if len(els) >= 2:
-            track = pycolmap.Track()
-            for i, j in els:
-                track.add_element(i, j)
-            pid = rec.add_point3D(X[p], track)
-            for i, j in els:
-                rec.image(i).set_point3D_for_point2D(j, pid)
+    add_tracks(rec, X, obs)
     return rec, times
 
 
