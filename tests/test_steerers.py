@@ -179,9 +179,10 @@ def test_an_order_8_steerer_matches_at_every_45_degree_power(tmp_path):
 def test_a_benchmark_method_spec_sets_the_matchers_settings():
     """``FEATURES+CONF@key=value``: the named conf with those settings, bound to the features'
     steerer; a malformed setting is a one-line error."""
-    from drkf_sfm.bench.evaluate import default_matcher, matcher_settings, method_matcher
+    from drkf_sfm.bench.evaluate import default_matcher, method_matcher
+    from drkf_sfm.matching.confs import parse_name
 
-    assert matcher_settings("mutual-nn-steered-subset@ratio=0.9@mode=max-matches") == (
+    assert parse_name("mutual-nn-steered-subset@ratio=0.9@mode=max-matches") == (
         "mutual-nn-steered-subset", {"ratio": 0.9, "mode": "max-matches"})
     m = method_matcher("aliked-n16rot+mutual-nn-steered-subset@ratio=0.9", default_matcher())
     assert (m.conf["ratio"], m.conf["mode"], m.conf["steerer"]) == (0.9, "subset", "aliked-n16rot")

@@ -122,16 +122,9 @@ def split_method(spec: str) -> tuple[str, str | None]:
     return features, matcher or None
 
 
-def matcher_settings(conf: str) -> tuple[str, dict]:
-    """``CONF@key=value@...`` -> (conf name, settings) (``matching.confs.parse_name``)."""
-    from ..matching.confs import parse_name
-
-    return parse_name(conf)
-
-
 def method_matcher(spec: str, default: Matcher) -> Matcher:
     """The matcher of a method spec: ``default`` unless it names a matcher conf after ``+``
-    (with ``@key=value`` settings, see ``matcher_settings``); a steered conf takes the
+    (with ``@key=value`` settings, see ``matching.confs.parse_name``); a steered conf takes the
     features' shipped steerer."""
     features, conf = split_method(spec)
     if conf is None:
