@@ -31,6 +31,7 @@ os.environ.setdefault("TQDM_MININTERVAL", "30")
 
 from drkf_sfm.atomic import write_json, write_text  # noqa: E402
 from drkf_sfm.sfm import reconstruct  # noqa: E402
+from drkf_sfm.features.confs import DEFAULT as DEFAULT_FEATURES  # noqa: E402
 from drkf_sfm.sim import SimConf, pose_errors, simulate  # noqa: E402
 
 BASE = dict(photos=30, width=640, height=480, yaw_jitter=3.0, tilt_jitter=1.0, seed=7)
@@ -71,7 +72,8 @@ def run_one(name: str, out: Path, features: str, matcher: str, rerun: bool = Fal
     conf = SimConf(**{**BASE, **SURVEYS[survey]})
     simulate(conf, out / survey / "survey", progress=False)
     folder = out / survey
-    recon = folder / f"recon-{features}-{matcher}" if survey == name else folder / f"recon-{name}"
+    recon = folder / (f"recon-{features}-{matcher}" if survey == name
+                      else f"recon-{name}-{features}-{matcher}")
     if rerun and recon.exists():
         import shutil
         shutil.rmtree(recon)
@@ -103,7 +105,11 @@ def run_peer(name: str, out: Path, rerun: bool = False) -> dict:
     summary = run(out / name / "survey" / "images", out / name / "colmap-sift",
                   BenchOptions(skip_ours=True, peer_matching="exhaustive", device="cpu", overwrite=rerun))
     row = summary["pipelines"][0]
-    return {"peer_wall_s": row.get("wall_s"), "peer_registered": row.get("registered")}
+    # the same measure as ours: its largest model against the truth, after a similarity
+    model = Path(row.get("folder") or "") / "sparse" / "0"
+    err = pose_errors(model, out / name / "survey" / "truth.json") if model.is_dir() else {}
+    return {"peer_wall_s": row.get("wall_s"), "peer_registered": row.get("registered"),
+            "peer_position_median_m": (err.get("position_m") or {}).get("median")}
 
 
 def _f(value, spec: str, suffix: str = "", scale: float = 1.0) -> str:
@@ -113,7 +119,8 @@ def _f(value, spec: str, suffix: str = "", scale: float = 1.0) -> str:
 def markdown(rows: list[dict]) -> str:
     head = ("| survey | features | registered | placed (GPS) | position error, median | "
             "of flying height | reproj. px | verdict | honest | map s | pycolmap SIFT s (registered) | "
-            "map / pycolmap |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+            "map / pycolmap | pycolmap position error, median |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     body = ""
     for r in rows:
         verdict = f"{r['verdict']}" + (f": {r['first_reason']}" if r["first_reason"] else "")
@@ -124,7 +131,8 @@ def markdown(rows: list[dict]) -> str:
                  f"{'' if r.get('honest') is None else 'yes' if r['honest'] else '**no**'} | {_f(r['map_s'], '.0f')} | "
                  f"{_f(r.get('peer_wall_s'), '.0f')}"
                  + (f" ({r['peer_registered']}/{r['photos']})" if r.get("peer_registered") is not None else "")
-                 + f" | {_f(r.get('map_over_peer'), '.2f', 'x')} |\n")
+                 + f" | {_f(r.get('map_over_peer'), '.2f', 'x')} "
+                 f"| {_f(r.get('peer_position_median_m'), '.2f', ' m')} |\n")
     return head + body
 
 
@@ -132,8 +140,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--output", type=Path, default=Path("outputs/hard_surveys"))
     p.add_argument("--only", default=None, help="comma-separated survey names")
-    p.add_argument("--features", default="drkf")
-    p.add_argument("--matcher", default="mutual-nn")
+    p.add_argument("--features", default=DEFAULT_FEATURES)
+    p.add_argument("--matcher", default="auto", help="default auto: the one reconstruct picks")
     p.add_argument("--peer", action="store_true", help="also run pycolmap's SIFT pipeline on each survey")
     p.add_argument("--rerun", action="store_true",
                    help="reconstruct again from scratch (timings measured in this invocation)")

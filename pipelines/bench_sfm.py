@@ -1,6 +1,6 @@
 """Side-by-side SfM acceptance benchmark: our pipeline vs pycolmap's own SIFT pipeline.
 
-    python pipelines/bench_sfm.py IMAGES --output OUTDIR [--features drkf]
+    python pipelines/bench_sfm.py IMAGES --output OUTDIR [--features drkf-v3]
         [--peer-matching exhaustive|spatial|both] [--no-priors-too] [--overwrite]
 
 On the same photos, in one invocation:
@@ -35,15 +35,17 @@ from drkf_sfm.bench.sfm_compare import PEER_MATCHING, BenchOptions, run  # noqa:
 from drkf_sfm.bench.sfm_compare.common import log  # noqa: E402
 from drkf_sfm.bench.tables import sfm_summary_markdown  # noqa: E402
 from drkf_sfm.errors import UserError  # noqa: E402
+from drkf_sfm.features.confs import DEFAULT as DEFAULT_FEATURES  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("images", type=Path, help="folder of photos (with EXIF GPS)")
     p.add_argument("--output", "-o", type=Path, required=True, help="benchmark output folder")
-    p.add_argument("--features", default="drkf", help="our feature conf (default drkf)")
-    p.add_argument("--matcher", default="mutual-nn",
-                   help="our matcher conf (default mutual-nn; e.g. mutual-nn-steered-subset)")
+    p.add_argument("--features", default=DEFAULT_FEATURES,
+                   help="our feature conf (default %(default)s, reconstruct's)")
+    p.add_argument("--matcher", default="auto",
+                   help="our matcher conf (default auto: the one reconstruct picks for the features)")
     p.add_argument("--peer-matching", choices=(*PEER_MATCHING, "both", "none"),
                    default="exhaustive", help="pycolmap matching of the peer (default "
                    "%(default)s; 'none' runs no peer)")

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 import drkf_sfm  # noqa: F401  (before any test imports pycolmap: drkf_sfm/_zlib.py)
+from drkf_sfm.features import confs as feature_confs
 from drkf_sfm.sfm import exif
 
 _REPO = Path(__file__).resolve().parents[1]
@@ -16,10 +17,10 @@ SHARED = next((p / "shared" for p in _REPO.parents if (p / "shared" / "datasets"
 CALITERRA = SHARED / "datasets" / "caliterra" / "images"
 
 # The small real reconstruction that test_reconstruct and test_export share (built once per
-# session): the product's default features (the shipped DRKF weights) on two neighbouring
+# session): the product's default features and matcher (drkf-v3, matched steered) on two neighbouring
 # strips flown in opposite directions (images rotated ~180 deg between them), 4 images each:
 # GPS spread 44 x 30 m, far from a straight line.
-RECON_FEATURES = "drkf"
+RECON_FEATURES = feature_confs.DEFAULT
 RECON_MAX_KEYPOINTS = 2048
 ORTHO_GSD = 0.1
 CALITERRA_SUBSET = ["IMG_9388.jpg", "IMG_9389.jpg", "IMG_9390.jpg", "IMG_9391.jpg",

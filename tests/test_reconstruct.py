@@ -19,7 +19,7 @@ from drkf_sfm.sfm import database, mapping, output_folder, reconstruct
 
 from conftest import CALITERRA  # noqa: E402  (../shared beside the repository)
 from conftest import CALITERRA_SUBSET as SUBSET  # noqa: E402
-from conftest import RECON_FEATURES as FEATURES  # noqa: E402  (the shipped DRKF weights)
+from conftest import RECON_FEATURES as FEATURES  # noqa: E402  (the default features)
 from conftest import RECON_MAX_KEYPOINTS as MAX_KEYPOINTS  # noqa: E402
 pytestmark = pytest.mark.skipif(not CALITERRA.is_dir(), reason="caliterra dataset not present")
 
@@ -107,10 +107,10 @@ def test_rerun_with_other_weights_is_refused(run, tmp_path):
     with new ones."""
     import json
     state = json.loads((run["out"] / "state.json").read_text())
-    assert state["settings"]["feature_fingerprint"].startswith("drkf-n2048-")
+    assert state["settings"]["feature_fingerprint"].startswith(f"{FEATURES}-n2048-")
     copy = tmp_path / "out"
     shutil.copytree(run["out"], copy)
-    state["settings"]["feature_fingerprint"] = "drkf-n2048-x1-0123456789"
+    state["settings"]["feature_fingerprint"] = f"{FEATURES}-n2048-x1-0123456789"
     (copy / "state.json").write_text(json.dumps(state))
     with pytest.raises(UserError, match="feature_fingerprint"):
         reconstruct.run(run["images"], copy, features=FEATURES, max_keypoints=MAX_KEYPOINTS)

@@ -189,3 +189,40 @@ def test_a_benchmark_method_spec_sets_the_matchers_settings():
     assert method_matcher("sift", default_matcher()) is not m
     with pytest.raises(UserError, match="key=value"):
         method_matcher("aliked-n16rot+mutual-nn-steered-subset@0.9", default_matcher())
+
+
+@needs_data
+def test_reconstructs_default_features_are_matched_steered_with_the_ratio_test(tmp_path):
+    from drkf_sfm.features import confs as feature_confs
+    from drkf_sfm.sfm.reconstruct import ReconstructConf
+
+    default = ReconstructConf().resolve_matcher()
+    assert default.features == feature_confs.DEFAULT == "drkf-v3"
+    assert default.matcher == "mutual-nn-steered-subset@ratio=0.85"
+    # features without a measured steered matcher keep plain mutual NN; a named matcher stays
+    assert ReconstructConf(features="sift").resolve_matcher().matcher == confs.DEFAULT
+    assert ReconstructConf(matcher="mutual-nn-ratio").resolve_matcher().matcher == "mutual-nn-ratio"
+    assert confs.for_features(feature_confs.get("aliked-n16rot")) == "mutual-nn-steered-subset"
+
+    import cv2
+
+    images = tmp_path / "images"
+    images.mkdir()
+    img = cv2.resize(cv2.imread(str(CALITERRA / "IMG_9370.jpg")), (320, 240),
+                     interpolation=cv2.INTER_AREA)
+    cv2.imwrite(str(images / "a.png"), img)
+    cv2.imwrite(str(images / "b.png"), np.ascontiguousarray(np.rot90(img, 1)))
+    feats = extract.main(feature_confs.get(default.features, max_keypoints=512, resize_max=None),
+                         images, tmp_path / "f.h5")
+    (tmp_path / "pairs.txt").write_text("a.png b.png\n")
+    name, settings = confs.parse_name(default.matcher)
+    out = match.main(confs.make_conf(name, **settings), tmp_path / "pairs.txt", feats,
+                     tmp_path / "m.h5")
+    from drkf_sfm.steerers import resolve
+
+    order = resolve("drkf-v3").order
+    with h5io.open_input(out) as f:
+        key, _ = h5io.find_pair(f, "a.png", "b.png")
+        assert int(f[key].attrs["steer_power"]) == order // 4
+        assert (f[key]["matches0"][()] >= 0).sum() > 50
+    assert h5io.read_conf(out)["ratio"] == 0.85

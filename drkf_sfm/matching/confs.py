@@ -17,6 +17,14 @@ from .matchers import available_matchers, load_matcher
 from .matchers.base import BaseMatcher
 
 DEFAULT = "mutual-nn"
+AUTO = "auto"  # reconstruct's default: the matcher measured best with the features (for_features)
+
+# Features whose best matcher through SfM is not DEFAULT (docs/results/sfm.md, "The default:
+# drkf-v3 steered with the ratio test"): their descriptors are steerable, not invariant.
+FOR_FEATURES: Mapping[str, str] = MappingProxyType({
+    "drkf-v3": "mutual-nn-steered-subset@ratio=0.85",
+    "aliked-n16rot": "mutual-nn-steered-subset",
+})
 
 # name -> (description, model section)
 _NAMED: Mapping[str, tuple[str, Mapping[str, Any]]] = MappingProxyType({
@@ -41,6 +49,13 @@ def conf_names() -> dict[str, str]:
     for name in available_matchers():
         out.setdefault(name, "plug-in matcher, default settings")
     return out
+
+
+def for_features(features: str | Mapping[str, Any]) -> str:
+    """The matcher conf ``auto`` stands for with these features (a conf name, a .pt path or a
+    conf dict): the measured one of ``FOR_FEATURES``, else ``DEFAULT``."""
+    name = features if isinstance(features, str) else (features.get("model") or {}).get("name")
+    return FOR_FEATURES.get(str(name), DEFAULT)
 
 
 def make_conf(name: str = DEFAULT, **settings: Any) -> dict:

@@ -6,10 +6,11 @@ import argparse
 from pathlib import Path
 
 from ..errors import UserError
+from ..features import confs as feature_confs
 from .database import CAMERA_MODELS, CAMERA_MODES, DEFAULT_GPS_STD
 from .mapping import MAPPERS
 
-DEFAULT_FEATURES = "drkf"
+DEFAULT_FEATURES = feature_confs.DEFAULT
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -104,11 +105,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("images", type=Path, help="folder of photos")
     p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
     p.add_argument("--features", default=DEFAULT_FEATURES,
-                   help="feature conf (default %(default)s; e.g. drkf-mofa, base, sift)")
-    p.add_argument("--matcher", default="mutual-nn", metavar="CONF",
-                   help="matcher conf (default %(default)s; mutual-nn-ratio: Lowe ratio 0.9, "
-                        "verification 2.5-4.4x faster, a less accurate model on repetitive "
-                        "texture; see drkf-sfm match --help)")
+                   help="feature conf (default %(default)s; e.g. drkf, aliked-n16rot, sift)")
+    p.add_argument("--matcher", default="auto", metavar="CONF",
+                   help="matcher conf (default auto: mutual-nn-steered-subset@ratio=0.85 for "
+                        "drkf-v3, mutual-nn-steered-subset for aliked-n16rot, mutual-nn "
+                        "otherwise; NAME@ratio=0.9 sets a setting; see drkf-sfm match --help)")
     p.add_argument("--pairs", choices=("gps", "exhaustive", "sequential"), default="gps")
     p.add_argument("--num-neighbors", type=int, default=20)
     p.add_argument("--max-keypoints", type=int, default=4096)

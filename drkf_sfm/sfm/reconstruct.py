@@ -25,6 +25,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import UserError
+from ..features import confs as feature_confs
 from ..features import h5io
 from ..features.images import image_names
 from . import camera_model as camera_models
@@ -47,10 +48,12 @@ _FEATURE_SETTINGS = ("features", "feature_fingerprint", "max_keypoints", "resize
 class ReconstructConf:
     """Every setting of ``drkf-sfm reconstruct`` (the command-line defaults)."""
 
-    features: str | dict = "drkf"  # a name from features.confs, a .pt path or a conf dict
+    features: str | dict = feature_confs.DEFAULT  # a features.confs name, a .pt path or a conf dict
     max_keypoints: int = 4096
     resize_max: int | None = 1600
-    matcher: str | dict = "mutual-nn"  # a name from matching.confs or a conf dict
+    # a name from matching.confs or a conf dict; "auto": the one measured best with the
+    # features (matching.confs.for_features)
+    matcher: str | dict = "auto"
     pairs: str = "gps"  # gps | exhaustive | sequential
     num_neighbors: int = 20
     use_priors: bool = True
@@ -100,7 +103,15 @@ class ReconstructConf:
             raise UserError(f"--executor must be one of {', '.join(ENGINES)}, not {self.executor!r}")
         from ..matching import confs as match_confs
 
-        match_confs.resolve(self.matcher)  # an unknown matcher fails now, not after extraction
+        match_confs.resolve(self.resolve_matcher().matcher)  # an unknown matcher fails now
+
+    def resolve_matcher(self) -> "ReconstructConf":
+        """This conf with matcher ``auto`` replaced by the features' own matcher conf."""
+        from ..matching import confs as match_confs
+
+        if self.matcher != match_confs.AUTO:
+            return self
+        return dataclasses.replace(self, matcher=match_confs.for_features(self.features))
 
 
 def main(conf: ReconstructConf, image_dir: str | Path, output_dir: str | Path
@@ -111,6 +122,7 @@ def main(conf: ReconstructConf, image_dir: str | Path, output_dir: str | Path
     pairs and an unregistered model without priors.
     """
     conf.check()
+    conf = conf.resolve_matcher()
     image_dir = Path(image_dir)
     names = image_names(image_dir)
     output_dir = prepare_output(output_dir)

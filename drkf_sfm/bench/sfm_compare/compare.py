@@ -19,7 +19,9 @@ from typing import Any, Mapping
 import pycolmap
 
 from ...atomic import write_text
+from ...features import confs as feature_confs
 from ...features.images import image_names
+from ...matching.confs import AUTO, for_features
 from ...sfm import exif, georef, mapping, report
 from ...sfm.database import set_colmap_verbosity
 from ...sfm.output_folder import prepare_output
@@ -34,8 +36,8 @@ from .residuals import residual_pattern, residual_vectors
 class BenchOptions:
     """Settings of ``run`` (the options of ``pipelines/bench_sfm.py``)."""
 
-    features: str = "drkf"
-    matcher: str = "mutual-nn"  # our matcher conf (e.g. mutual-nn-steered-subset)
+    features: str = feature_confs.DEFAULT
+    matcher: str = AUTO  # our matcher conf; auto: the one reconstruct picks for the features
     peer_matching: str = "exhaustive"  # exhaustive, spatial, both or none
     no_priors_too: bool = False
     skip_ours: bool = False
@@ -128,12 +130,13 @@ def run(images: str | Path, output: str | Path, options: BenchOptions | None = N
     runs: list[tuple[str, str, dict[str, Any]]] = []   # (name, label, record)
     if not o.skip_ours:
         variants = [True] + ([False] if o.no_priors_too else [])
+        our_matcher = for_features(o.features) if o.matcher == AUTO else o.matcher
         for pri in variants:
             name = "ours" if pri else "ours-no-priors"
             rec = run_ours(images, out / name, o.features, pri, o.num_neighbors,
                            o.max_keypoints, o.resize_max, o.device, o.overwrite,
-                           share_from=None if pri else out / "ours", matcher=o.matcher)
-            matcher = "" if o.matcher == "mutual-nn" else f", {o.matcher}"
+                           share_from=None if pri else out / "ours", matcher=our_matcher)
+            matcher = "" if our_matcher == "mutual-nn" else f", {our_matcher}"
             runs.append((name, f"ours ({o.features}{matcher}, GPS pairs, "
                                f"{'GPS priors' if pri else 'no priors'})", rec))
     matchers = {"both": PEER_MATCHING, "none": ()}.get(o.peer_matching, (o.peer_matching,))

@@ -37,10 +37,11 @@ __all__ = ["Extractor", "ExtractorUnavailable", "ModelExtractor", "DRKFExtractor
 
 # name -> (class, settings that define the name, one-line description for the CLI help)
 _BUILTIN = (
-    ("drkf", DRKFExtractor, {"weights": "drkf"}, "DRKF network, shipped weights 'drkf' (default)"),
+    ("drkf", DRKFExtractor, {"weights": "drkf"},
+     "DRKF v2, the rotation-invariant student (shipped weights 'drkf')"),
     ("drkf-v1", DRKFExtractor, {"weights": "drkf-v1"}, "the first DRKF weights, trained from scratch"),
     ("drkf-v3", DRKFExtractor, {"weights": "drkf-v3"},
-     "DRKF v3, the steerable student (match it with mutual-nn-steered-subset)"),
+     "DRKF v3, the steerable student (reconstruct's default; match it steered)"),
     ("drkf-mofa", DRKFExtractor, {"weights": "base", "mofa": 4},
      "MOFA (4 x 90 deg average) over the shipped 'base' network"),
     ("base", DRKFExtractor, {"weights": "base"}, "plain network, shipped weights 'base'"),
