@@ -111,7 +111,7 @@ def test_optional_peer_output_contract(name):
     assert 0 < n <= 100 and out["descriptors"].shape == (n, ex.descriptor_dim)
     assert out["keypoints"].dtype == np.float32 and out["scores"].shape == (n,)
     np.testing.assert_allclose(np.linalg.norm(out["descriptors"], axis=1), 1, atol=1e-5)
-    if name == "xfeat":  # it describes given points (the steerer fit's path) as it does its own
+    if name in ("xfeat", "disk"):  # they describe given points (the steerer fit's path) as their own
         again = ex.describe(_small(size=(160, 128)), out["keypoints"])
         np.testing.assert_allclose(again, out["descriptors"], atol=1e-5)
 

@@ -134,3 +134,21 @@ def test_matches_no_better_than_chance_are_told_apart():
     assert kind == "weak" and beats and k >= len(true)
     q2[noise[:, 1]] = p1 + [37.0, -21.0] + rng.normal(0, 0.5, p1.shape)
     assert judged(q2)[0] == "strong"
+
+
+def test_a_pair_with_few_inliers_is_weak_whatever_their_share():
+    """Ratio-tested matches are few, so chance inliers can be a large share of them (snow:
+    38-66 inliers, up to 40 % of the matches): under CHANCE_STRONG_INLIERS a pair is weak, so
+    tested against chance, and a real motion among its matches still passes the test."""
+    rng = np.random.default_rng(5)
+    camera, p1, p2 = _lattice_pair(rng, n=150)
+    tvg = database.two_view_options(0)
+    matches = np.c_[np.arange(len(p1)), rng.permutation(len(p2))].astype(np.uint32)
+    true = rng.choice(len(p1), 60, replace=False)
+    q2 = p2.copy()
+    q2[matches[true, 1]] = p1[true] + [37.0, -21.0] + rng.normal(0, 0.5, (len(true), 2))
+    geom = pycolmap.estimate_two_view_geometry(camera, p1, camera, q2, matches, tvg)
+    k = len(geom.inlier_matches)
+    assert database.CHANCE_TEST_BELOW * len(matches) <= k < database.CHANCE_STRONG_INLIERS
+    assert database.strength(geom, len(matches), tvg) == "weak"  # by its share alone: strong
+    assert database.beats_chance(camera, p1, camera, q2, matches, geom, tvg, seed=1)

@@ -263,9 +263,17 @@ VERIFY_OPTIONS = MappingProxyType({"max_num_trials": 5000, "min_inlier_ratio": 0
 # a-contrario test, as AC-RANSAC's; docs/robustness.md). A photo with a strong pair keeps its
 # weak pairs as COLMAP verifies them: on a real survey many weak pairs carry a few dozen true
 # matches among chance ones, and the mapper places the photo by its strong pairs anyway.
+# A strong pair also needs CHANCE_STRONG_INLIERS: ratio-tested matches are few, so a chance
+# pair's share of inliers can pass 0.2 (snow, steered at ratio 0.85: 38-66 inliers, up to 40 %
+# of the matches), while a real photo's best pair has hundreds (172-2,048 on the shared and
+# simulated surveys).
 CHANCE_TEST_BELOW = 0.2    # inliers / matches under which a pair is weak
+CHANCE_STRONG_INLIERS = 100  # inliers under which a pair is weak, whatever their share
 CHANCE_MARGIN = 1.5        # a tested pair is kept with this many times the shuffled matches' inliers
 CHANCE_TRIALS = 1000       # RANSAC trials of the shuffled estimate
+# what decides the verified geometries besides the matches (the import stage's key)
+VERIFICATION = MappingProxyType({**VERIFY_OPTIONS, "chance": (CHANCE_TEST_BELOW, CHANCE_STRONG_INLIERS,
+                                                              CHANCE_MARGIN, CHANCE_TRIALS)})
 
 
 def chance_inliers(camera1, points1: np.ndarray, camera2, points2: np.ndarray, matches: np.ndarray,
@@ -286,7 +294,8 @@ def strength(geom, num_matches: int, tvg: pycolmap.TwoViewGeometryOptions) -> st
     k = 0 if geom is None else len(geom.inlier_matches)
     if k < tvg.min_num_inliers:
         return "none"
-    return "weak" if k < CHANCE_TEST_BELOW * num_matches else "strong"
+    weak = k < CHANCE_TEST_BELOW * num_matches or k < CHANCE_STRONG_INLIERS
+    return "weak" if weak else "strong"
 
 
 def beats_chance(camera1, points1: np.ndarray, camera2, points2: np.ndarray, matches: np.ndarray,

@@ -307,7 +307,7 @@ class _Run:
     def import_(self, survey: Survey, priors: bool) -> None:
         c = self.conf
         key = digest(self.stages.key("match"), c.camera_mode, list(c.gps_std) if priors else None,
-                     c.camera_model)
+                     c.camera_model, dict(database.VERIFICATION))
         if not self.stages.done("import", key, [self.paths["database"]]):
             self.stages.forget("map")
         self.stages.run("import", key, lambda: database.import_features(
