@@ -159,6 +159,29 @@ def test_no_model_with_the_focal_held_is_mapped_again_refined(tmp_path):
     assert calls == [{"ba_refine_focal_length": False}]
 
 
+def test_no_lens_refinement_once_the_map_stage_is_out_of_time(tmp_path, monkeypatch):
+    from drkf_sfm.sfm.stages import Stages
+
+    stages = Stages(tmp_path)
+    mapped = pycolmap.Reconstruction()
+    mapped.add_camera(pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.SIMPLE_RADIAL,
+                                                           500.0, 640, 480))
+
+    def map_once(options):
+        with stages.timed("map"):
+            stages.data["mapping_focal"] = {"held": False, "reason": "test"}
+            return mapped
+
+    def refine(*args, **kwargs):
+        raise AssertionError("refined past the time limit")
+
+    monkeypatch.setattr(camera_model, "refine", refine)
+    assert camera_model.map_and_refine(map_once, {}, stages, out_of_time=lambda: True) is mapped
+    decision = stages.data["camera_model"]
+    assert decision["skipped"] and decision["kept"] == "SIMPLE_RADIAL"
+    assert "time limit" in decision["reason"] and "camera_model" not in stages.timings
+
+
 @pytest.fixture(scope="module")
 def flat_block(tmp_path_factory):
     """40 simulated nadir photos of gently rolling ground, distortion-free (PINHOLE), mapped

@@ -243,14 +243,17 @@ def check_hold_focal(hold_focal: bool, camera_model: str | None) -> None:
 
 
 def map_and_refine(map_once: Callable[[Mapping[str, Any] | None], pycolmap.Reconstruction | None],
-                   options: Mapping[str, Any] | None, stages: Any, refine_lens: bool = True
+                   options: Mapping[str, Any] | None, stages: Any, refine_lens: bool = True,
+                   out_of_time: Callable[[], bool] = lambda: False
                    ) -> pycolmap.Reconstruction | None:
     """Map (``map_once(mapper options)``, which records ``mapping_focal`` in ``stages.data``),
     then ``refine`` the lens. A mapping that held the focal at its EXIF prior and built no
     model, or whose refinement wants the focal moved beyond ``MAX_HELD_FOCAL_CHANGE``, had a
     wrong prior: map again with the focal refined, as COLMAP does (caliterra with its prior at
     0.8x: 0.94 px held, 0.75 px refined; docs/results.md "Speed"). The decision goes to
-    ``stages.data["camera_model"]``; the first try's time counts in the map stage's."""
+    ``stages.data["camera_model"]``; the first try's time counts in the map stage's.
+    ``out_of_time()`` true after mapping (the map stage's limit reached): the model is kept as
+    mapped, unrefined, so that the limit bounds the lens refinement too."""
     options = dict(options or {})
     chosen = user_focal_choice(options) is not None  # never overridden
 
@@ -269,6 +272,12 @@ def map_and_refine(map_once: Callable[[Mapping[str, Any] | None], pycolmap.Recon
         rec = again("no model with the focal held at its EXIF prior", stages.timings["map"])
     if rec is None:
         return None
+    if out_of_time():
+        mapped = "/".join(sorted({cam.model.name for cam in rec.cameras.values()})) or MAPPING_MODEL
+        stages.data["camera_model"] = {"mapped_with": mapped, "kept": mapped, "skipped": True,
+                                       "reason": "not refined: the map stage's time limit was reached"}
+        logger.warning("warning: lens refinement skipped: the map stage's time limit was reached")
+        return rec
     with stages.timed("camera_model"):
         rec, decision = refine(rec, focal_held=stages.data["mapping_focal"]["held"])
     if "warning" in decision and not chosen:

@@ -81,12 +81,14 @@ class _Stage:
                                            options=options, mapper=self.mapper, notes=timer.data,
                                            hold_focal=auto and a.hold_focal, deadline=self.deadline)
 
-        rec = camera_models.map_and_refine(map_once, a.options, timer, refine_lens=auto)
+        rec = camera_models.map_and_refine(map_once, a.options, timer, refine_lens=auto,
+                                           out_of_time=self.deadline.passed)
         if rec is not None and self.readout_s > 0:
             t1 = time.perf_counter()
             timer.data["rolling_shutter"] = self.correct_readout(rec)
             timer.add("map", time.perf_counter() - t1)  # part of the map stage's time
-        if rec is not None and auto and mapping.user_focal_choice(a.options) is None:
+        if rec is not None and auto and mapping.user_focal_choice(a.options) is None \
+                and not self.deadline.passed():
             t1 = time.perf_counter()
             rec, decision = camera_models.focal_at_prior(
                 rec, camera_models.prior_focals(self.database_path))
