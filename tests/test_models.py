@@ -235,3 +235,22 @@ def test_shipped_weights_load_and_extract_on_a_real_image(name):
     torch.manual_seed(0)
     assert precision(model) > 0.6
     assert precision(build_model("base").eval()) < 0.1
+
+
+def test_quadratic_refinement_finds_the_peak_of_a_parabola_and_extraction_takes_it():
+    from drkf_sfm.models.keypoints import extract_keypoints, refine_quadratic
+
+    h, w = 24, 32
+    yy, xx = torch.meshgrid(torch.arange(h).float(), torch.arange(w).float(), indexing="ij")
+    peak = torch.tensor([[12.3, 9.8]])
+    scores = (1 - 0.01 * ((xx - peak[0, 0]) ** 2 + 2 * (yy - peak[0, 1]) ** 2)).clamp(min=0)
+    refined = refine_quadratic(scores, torch.tensor([[12.0, 10.0]]))
+    torch.testing.assert_close(refined, peak, atol=1e-4, rtol=0)
+    # a flat neighbourhood (no curvature) stays on its pixel
+    torch.testing.assert_close(refine_quadratic(torch.ones(h, w), torch.tensor([[5.0, 6.0]])),
+                               torch.tensor([[5.0, 6.0]]))
+    dense = torch.randn(1, 8, h // 8, w // 8)
+    out = extract_keypoints(scores[None, None], dense, max_keypoints=1, border=2, subpixel="quadratic")
+    torch.testing.assert_close(out[0]["keypoints"], peak, atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="subpixel"):
+        extract_keypoints(scores[None, None], dense, max_keypoints=1, subpixel="cubic")

@@ -34,6 +34,27 @@ def refine_subpixel(scores: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     return xy + delta.clamp(-0.5, 0.5)
 
 
+def refine_quadratic(scores: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """The peak of a parabola through the score and its two neighbours, per axis (SIFT's
+    second-order fit, separable), around integer keypoints ``xy`` (N, 2) of a (H, W) map;
+    offsets clamped to half a pixel (a flat or saddle neighbourhood stays put)."""
+    h, w = scores.shape
+    x, y = xy[:, 0].long().clamp(1, w - 2), xy[:, 1].long().clamp(1, h - 2)
+    c = scores[y, x]
+
+    def offset(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        curvature = lo - 2 * c + hi
+        safe = torch.where(curvature < 0, curvature, -torch.ones_like(curvature))
+        return torch.where(curvature < 0, 0.5 * (lo - hi) / safe, torch.zeros_like(c)).clamp(-0.5, 0.5)
+
+    delta = torch.stack([offset(scores[y, x - 1], scores[y, x + 1]),
+                         offset(scores[y - 1, x], scores[y + 1, x])], 1)
+    return xy + delta
+
+
+SUBPIXEL = {True: refine_subpixel, "softmax": refine_subpixel, "quadratic": refine_quadratic}
+
+
 def sample_descriptors(descriptors: torch.Tensor, xy: torch.Tensor, cell: int) -> torch.Tensor:
     """Bilinearly sample a (D, h, w) descriptor map at pixel positions ``xy`` (N, 2); (N, D), L2-normed.
 
@@ -54,7 +75,7 @@ def extract_keypoints(
     border: int = 4,
     threshold: float = 0.0,
     cell: int = 8,
-    subpixel: bool = True,
+    subpixel: bool | str = True,
 ) -> list[dict[str, torch.Tensor]]:
     """Keypoints from dense maps, one dict per batch element.
 
@@ -65,6 +86,8 @@ def extract_keypoints(
         scores: (B, 1, H, W) detection scores in [0, 1].
         descriptors: (B, D, ceil(H/cell), ceil(W/cell)) dense descriptors, or a function
             ``(batch index, xy (N, 2)) -> (N, D)`` that describes the points themselves.
+        subpixel: ``True`` / ``"softmax"`` (a soft-argmax of the 3x3 scores), ``"quadratic"``
+            (``refine_quadratic``) or ``False`` (integer pixels).
     Returns:
         ``keypoints`` (N, 2) x, y in input pixels (top-left pixel centre = 0, 0), ``scores`` (N),
         ``descriptors`` (N, D), sorted by decreasing score.
@@ -84,7 +107,9 @@ def extract_keypoints(
         vals, idx = vals[keep], idx[keep]
         xy = torch.stack([idx % w, idx // w], 1).to(scores.dtype)
         if subpixel and len(xy):
-            xy = refine_subpixel(scores[i, 0], xy)
+            if subpixel not in SUBPIXEL:
+                raise ValueError(f"subpixel must be one of {list(SUBPIXEL)} or False, not {subpixel!r}")
+            xy = SUBPIXEL[subpixel](scores[i, 0], xy)
         if callable(descriptors):
             desc = descriptors(i, xy) if len(xy) else None
             if desc is None:
