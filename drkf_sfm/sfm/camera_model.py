@@ -180,6 +180,12 @@ def _lens_trial(rec: pycolmap.Reconstruction, model: str | None, before: float, 
     return trial, None
 
 
+def mapped_models(rec: pycolmap.Reconstruction) -> str:
+    """The camera model(s) ``rec`` was mapped with: the database's (SIMPLE_RADIAL under
+    ``--camera-model auto``; ``map`` takes any), e.g. ``SIMPLE_RADIAL``."""
+    return "/".join(sorted({cam.model.name for cam in rec.cameras.values()})) or MAPPING_MODEL
+
+
 def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held: bool = False
            ) -> tuple[pycolmap.Reconstruction, dict[str, Any]]:
     """``rec`` bundle-adjusted under ``model`` if that is well constrained, sane and lowers
@@ -190,8 +196,7 @@ def refine(rec: pycolmap.Reconstruction, model: str = REFINED_MODEL, focal_held:
     terms are freed and kept under the same rules (the focal may move
     ``MAX_HELD_FOCAL_CHANGE``); when a lens that pays for itself wants more, the decision
     carries a ``warning``."""
-    # the database's model (SIMPLE_RADIAL under --camera-model auto; `map` takes any)
-    mapped = "/".join(sorted({cam.model.name for cam in rec.cameras.values()})) or MAPPING_MODEL
+    mapped = mapped_models(rec)
     decision: dict[str, Any] = {"mapped_with": mapped, "tried": model, "kept": mapped}
     n_img, n_pts = rec.num_reg_images(), rec.num_points3D()
     if n_img < MIN_IMAGES or n_pts < MIN_POINTS:
@@ -273,7 +278,7 @@ def map_and_refine(map_once: Callable[[Mapping[str, Any] | None], pycolmap.Recon
     if rec is None:
         return None
     if out_of_time():
-        mapped = "/".join(sorted({cam.model.name for cam in rec.cameras.values()})) or MAPPING_MODEL
+        mapped = mapped_models(rec)
         stages.data["camera_model"] = {"mapped_with": mapped, "kept": mapped, "skipped": True,
                                        "reason": "not refined: the map stage's time limit was reached"}
         logger.warning("warning: lens refinement skipped: the map stage's time limit was reached")
