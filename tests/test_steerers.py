@@ -189,6 +189,9 @@ def test_a_benchmark_method_spec_sets_the_matchers_settings():
     assert method_matcher("sift", default_matcher()) is not m
     with pytest.raises(UserError, match="key=value"):
         method_matcher("aliked-n16rot+mutual-nn-steered-subset@0.9", default_matcher())
+    # the same form in any conf name (drkf-sfm match --matcher); an explicit setting wins
+    assert confs.make_conf("mutual-nn@ratio=0.9") == confs.make_conf("mutual-nn", ratio=0.9)
+    assert confs.make_conf("mutual-nn@ratio=0.9", ratio=0.8)["model"]["ratio"] == 0.8
 
 
 @needs_data

@@ -58,8 +58,17 @@ def for_features(features: str | Mapping[str, Any]) -> str:
     return FOR_FEATURES.get(str(name), DEFAULT)
 
 
+def matcher_for(matcher: str | Mapping[str, Any], features: str | Mapping[str, Any]
+                ) -> str | Mapping[str, Any]:
+    """``matcher`` as given, or for ``AUTO`` the features' own (``for_features``)."""
+    return for_features(features) if matcher == AUTO else matcher
+
+
 def make_conf(name: str = DEFAULT, **settings: Any) -> dict:
-    """The conf called ``name``, with ``settings`` (e.g. ``ratio=0.9``) overriding its model's."""
+    """The conf called ``name`` (``NAME@key=value`` changes its settings, see ``parse_name``),
+    with ``settings`` (e.g. ``ratio=0.9``) overriding its model's and the name's."""
+    name, named = parse_name(name)
+    settings = {**named, **settings}
     if name in _NAMED:
         model = dict(_NAMED[name][1])
     elif name in available_matchers():
@@ -91,8 +100,7 @@ def resolve(conf: str | Mapping[str, Any] | None) -> tuple[dict, BaseMatcher]:
     """(full conf, matcher) for a conf name (``NAME@key=value`` changes its settings, see
     ``parse_name``) or dict; a dict's ``output`` is kept if given."""
     if conf is None or isinstance(conf, str):
-        name, settings = parse_name(conf or DEFAULT)
-        conf = make_conf(name, **settings)
+        conf = make_conf(conf or DEFAULT)
     if not isinstance(conf, Mapping) or not isinstance(conf.get("model"), Mapping):
         raise UserError(f"a matcher conf is a name or a dict with a 'model' section, not {conf!r}")
     matcher = load_matcher(conf["model"])

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..errors import UserError
 from ..features import confs as feature_confs
+from ..matching import confs as match_confs
 from .database import CAMERA_MODELS, CAMERA_MODES, DEFAULT_GPS_STD
 from .mapping import MAPPERS
 
@@ -106,9 +107,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
     p.add_argument("--features", default=DEFAULT_FEATURES,
                    help="feature conf (default %(default)s; e.g. drkf, aliked-n16rot, sift)")
-    p.add_argument("--matcher", default="auto", metavar="CONF",
-                   help="matcher conf (default auto: mutual-nn-steered-subset@ratio=0.85 for "
-                        "drkf-v3, mutual-nn-steered-subset for aliked-n16rot, mutual-nn "
+    measured = ", ".join(f"{m} for {f}" for f, m in match_confs.FOR_FEATURES.items())
+    p.add_argument("--matcher", default=match_confs.AUTO, metavar="CONF",
+                   help=f"matcher conf (default {match_confs.AUTO}: {measured}, {match_confs.DEFAULT} "
                         "otherwise; NAME@ratio=0.9 sets a setting; see drkf-sfm match --help)")
     p.add_argument("--pairs", choices=("gps", "exhaustive", "sequential"), default="gps")
     p.add_argument("--num-neighbors", type=int, default=20)

@@ -109,9 +109,7 @@ class ReconstructConf:
         """This conf with matcher ``auto`` replaced by the features' own matcher conf."""
         from ..matching import confs as match_confs
 
-        if self.matcher != match_confs.AUTO:
-            return self
-        return dataclasses.replace(self, matcher=match_confs.for_features(self.features))
+        return dataclasses.replace(self, matcher=match_confs.matcher_for(self.matcher, self.features))
 
 
 def main(conf: ReconstructConf, image_dir: str | Path, output_dir: str | Path

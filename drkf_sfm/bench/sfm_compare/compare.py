@@ -21,7 +21,7 @@ import pycolmap
 from ...atomic import write_text
 from ...features import confs as feature_confs
 from ...features.images import image_names
-from ...matching.confs import AUTO, for_features
+from ...matching.confs import AUTO, matcher_for
 from ...sfm import exif, georef, mapping, report
 from ...sfm.database import set_colmap_verbosity
 from ...sfm.output_folder import prepare_output
@@ -130,7 +130,7 @@ def run(images: str | Path, output: str | Path, options: BenchOptions | None = N
     runs: list[tuple[str, str, dict[str, Any]]] = []   # (name, label, record)
     if not o.skip_ours:
         variants = [True] + ([False] if o.no_priors_too else [])
-        our_matcher = for_features(o.features) if o.matcher == AUTO else o.matcher
+        our_matcher = matcher_for(o.matcher, o.features)
         for pri in variants:
             name = "ours" if pri else "ours-no-priors"
             rec = run_ours(images, out / name, o.features, pri, o.num_neighbors,
