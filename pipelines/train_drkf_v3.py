@@ -24,6 +24,10 @@
    in bfloat16 autocast on batches made ahead by worker processes, its schedule's length fitted
    after 20 timed iterations to what is left of ``--minutes`` (10), the final validation and
    ship included. Re-running resumes the schedule it fitted.
+6. ``--objective invariant`` (the comparison, never shipped): the same run but with v2's
+   rotation-invariant objective on the same teacher, each view's target being the steerer's group
+   average (``train.distill_data``) and InfoNCE unsteered, in ``runs/v3/drkf-v3-invariant``;
+   validated with plain mutual NN, as an invariant descriptor is matched.
 """
 
 from __future__ import annotations
@@ -72,10 +76,10 @@ class Shipper:
     """The ``on_checkpoint`` of the run: validate, log the learning curve, ship when better."""
 
     def __init__(self, run_dir: Path, val_images, recipe: dict, args: argparse.Namespace, ship: bool,
-                 start: int = 0, init: str = "drkf (v2)"):
+                 start: int = 0, init: str = "drkf (v2)", steered: bool = True):
         self.run_dir, self.val, self.recipe, self.ship = run_dir, val_images, recipe, ship
         self.args, self.start, self.init = args, start, init
-        self.steerer = resolve(STEERER)
+        self.steerer = resolve(STEERER) if steered else None
         self.last: dict = {}  # the metrics of the last checkpoint
 
     def __call__(self, model, step: int) -> None:
@@ -186,6 +190,8 @@ def main() -> None:
     p.add_argument("--no-ship", dest="ship", action="store_false", help="validate, but never ship")
     p.add_argument("--from-shipped", action="store_true",
                    help="continue from the shipped drkf-v3 weights (a warm restart of --iterations more steps)")
+    p.add_argument("--objective", choices=("steerable", "invariant"), default="steerable",
+                   help="invariant: v2's objective on the same targets, for comparison (never ships)")
     p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3; 5e-4 with --from-shipped)")
     args = p.parse_args()
     t0 = time.time()
@@ -197,6 +203,9 @@ def main() -> None:
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         sys.exit(f"--recipe {args.recipe} --device {args.device}: no CUDA GPU here; "
                  "the cpu recipe is the one for this machine (or --device cpu)")
+    invariant = args.objective == "invariant"
+    if args.from_shipped and invariant:
+        sys.exit("--objective invariant starts from drkf (v2), as the steerable run did: drop --from-shipped")
     train_images, val_images, _, store = prepare(args.output, recipe["threads"],
                                                  recipe["teacher_scales"], args.device, turns=1)
 
@@ -213,10 +222,14 @@ def main() -> None:
     init, start, label, run = WEIGHTS_DIR / "drkf.pt", 0, "drkf (v2)", NAME
     if args.from_shipped:
         run, init, start, label = continue_from_shipped(args.output, recipe["iterations"])
+    if invariant:
+        run, args.ship = f"{NAME}-invariant", False
     lr = args.lr or (5e-4 if args.from_shipped else 1e-3)
     student = {"teacher_targets": str(store.root), "teacher_steerer": STEERER, "desc_head": "point",
-               "w_loc": 1.0, "fusion": "learned", "lr": lr, "init": str(init)}
-    shipper = Shipper(args.output / run, val_images, recipe, args, args.ship, start=start, init=label)
+               "w_loc": 1.0, "fusion": "learned", "lr": lr, "init": str(init),
+               "teacher_invariant": invariant}
+    shipper = Shipper(args.output / run, val_images, recipe, args, args.ship, start=start, init=label,
+                      steered=not invariant)
     weights = run_stage(run, "drkf-peer", args.output, common, train_images,
                         on_checkpoint=shipper, **student)
     # the last checkpoint was validated just now, unless the run was finished before this call

@@ -210,8 +210,33 @@ def test_upright_peer_teacher_describes_with_the_peer_itself():
         PeerTeacher(turns=3)
 
 
-def test_steered_student_stage_trains(store, tmp_path):
-    """A peer stage with a steerer trains, and validation matches over the steerer's powers."""
+def test_invariant_targets_are_the_steerers_group_average(store):
+    """``invariant=True``: every view's target is normalise(mean_k S_k d), whatever its
+    rotation, so both views of a point get the same target and no view is steered (turns 0);
+    the group average is unchanged by any power of an exact steerer."""
+    from drkf_sfm.steerers import Steerer
+
+    images, store = store
+    perm = np.roll(np.eye(128, dtype=np.float32), 32, 0)
+    mats = np.stack([np.linalg.matrix_power(perm, k) for k in range(4)])
+    steerer = Steerer(mats, "fake")
+    plain = DistillPairs(images, store, crop=96, seed=2, max_targets=400)
+    inv = DistillPairs(images, store, crop=96, seed=2, max_targets=400, steerer=steerer, invariant=True)
+    for i in range(6):
+        a, b = plain[i], inv[i]
+        assert int(b[13]) == int(b[14]) == 0
+        for v, d_plain, d_inv in ((a[7], a[6], b[6]), (a[11], a[10], b[10])):
+            want = torch.nn.functional.normalize(sum(d_plain[v] @ torch.from_numpy(m).T for m in mats), dim=1)
+            torch.testing.assert_close(d_inv[v], want, atol=1e-4, rtol=0)
+            torch.testing.assert_close(d_inv[v] @ torch.from_numpy(perm).T, d_inv[v], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="steerer"):
+        DistillPairs(images, store, crop=96, invariant=True)
+
+
+@pytest.mark.parametrize("invariant", [False, True])
+def test_steered_student_stage_trains(store, tmp_path, invariant):
+    """A peer stage with a steerer trains (steerable, or invariant to its group average), and
+    validation matches over the steerer's powers."""
     from drkf_sfm.steerers import Steerer
     from drkf_sfm.train.validate import keypoint_mma
 
@@ -220,8 +245,9 @@ def test_steered_student_stage_trains(store, tmp_path):
     path = Steerer(mats, "fake").save(tmp_path / "perm.npz")
     cfg = TrainConfig(stage="drkf-peer", output=str(tmp_path / "run"), iterations=4, batch_size=2,
                       crop=64, threads=1, teacher_targets=str(store.root), desc_head="point",
-                      teacher_steerer=str(path))
+                      teacher_steerer=str(path), teacher_invariant=invariant)
     tr = Trainer(cfg, images=images)
+    assert tr.data.invariant == invariant
     for _ in range(4):
         terms = tr.step()
     assert np.isfinite(terms["total"]) and terms["dis_desc"] > 0

@@ -10,6 +10,11 @@ descriptors are steered to the view's own in-plane rotation: ``S_k teacher(I)``,
 step nearest to the rotation at the view's centre. That is what the peer itself would describe
 in the turned view (``teacher(rot_k I) ~ S_k teacher(I)``, the steerer's fit), so the student
 learns sharp, rotation-equivariant descriptors that the same steerer matches at any angle.
+
+With ``invariant=True`` (the comparison #35 asks for: v2's rotation-invariant objective on the
+same sharp targets) every view's target is instead the steerer's group average
+``normalise(mean_k S_k teacher(I))``, the same at every rotation: what MOFA's average of the
+peer over the turned copies would give if the steerer were exact, so nothing is left to steer.
 """
 
 from __future__ import annotations
@@ -68,10 +73,12 @@ class DistillPairs(HomographyPairs):
     """
 
     def __init__(self, images: list[np.ndarray], store: TargetStore, scales=TEACHER_SCALES,
-                 max_targets: int = MAX_TARGETS, steerer=None, **kwargs):
+                 max_targets: int = MAX_TARGETS, steerer=None, invariant: bool = False, **kwargs):
         super().__init__(images, **kwargs)
+        if invariant and steerer is None:
+            raise ValueError("invariant targets are the steerer's group average: give a steerer")
         self.store, self.scales, self.max_targets = store, tuple(scales), max_targets
-        self.steerer = steerer
+        self.steerer, self.invariant = steerer, invariant
         missing = [(i, s) for i, img in enumerate(images) for s in self.scales if not store.has(img, s)]
         if missing:
             raise FileNotFoundError(
@@ -105,7 +112,10 @@ class DistillPairs(HomographyPairs):
         valid = np.zeros(self.max_targets, bool)
         kp_out[:k], desc[:k], valid[:k] = q[keep], t["descriptors"][keep], True
         turn = 0
-        if self.steerer is not None:
+        if self.invariant:
+            mean = np.einsum("kij,nj->ni", self.steerer.matrices, desc[:k]) / self.steerer.order
+            desc[:k] = mean / np.linalg.norm(mean, axis=1, keepdims=True).clip(1e-8)
+        elif self.steerer is not None:
             turn = turn_step(local_rotation_deg(H, centre), self.steerer.order)
             if turn:
                 steered = desc[:k] @ self.steerer.matrices[turn].T

@@ -70,6 +70,9 @@ class TrainConfig:
     # a steerer (name or .npz) of the peer: its targets are steered to each view's rotation and
     # the student learns to be steered by it (DRKF v3); empty: a rotation-invariant student (v2)
     teacher_steerer: str = ""
+    # with a steerer: its group average as every view's target and no steering in InfoNCE, i.e.
+    # v2's rotation-invariant objective on the steered teacher's sharp targets (for comparison)
+    teacher_invariant: bool = False
     # zoom of view 0 relative to the photo, and of view 1 relative to view 0 (data.HomographyPairs)
     base_scale: list = field(default_factory=lambda: [0.4, 1.0])
     scale_range: list = field(default_factory=lambda: [0.6, 1.5])
@@ -128,7 +131,8 @@ class Trainer:
                 self._steer = torch.from_numpy(self.steerer.matrices).to(self.device)
             self.data = DistillPairs(images, TargetStore(Path(cfg.teacher_targets)), cfg.teacher_scales,
                                      crop=cfg.crop, seed=cfg.seed, base_scale=tuple(cfg.base_scale),
-                                     scale_range=tuple(cfg.scale_range), steerer=self.steerer)
+                                     scale_range=tuple(cfg.scale_range), steerer=self.steerer,
+                                     invariant=cfg.teacher_invariant)
         else:
             self.data = HomographyPairs(images, crop=cfg.crop, seed=cfg.seed, base_scale=tuple(cfg.base_scale),
                                         scale_range=tuple(cfg.scale_range))
@@ -223,7 +227,7 @@ class Trainer:
         # one pass per view: each output's ``describe`` then covers exactly its own batch
         out0, out1 = self._dense(self.model, img0), self._dense(self.model, img1)
         steer = None
-        if self.steerer is not None:
+        if self.steerer is not None and not cfg.teacher_invariant:
             steer = self._steer[(turn1 - turn0) % self.steerer.order]
         terms = {"desc": descriptor_loss(out0, out1, H, m0, m1, kind=cfg.desc_loss, detach_scores=True,
                                          steer=steer)}
