@@ -6,7 +6,7 @@ import shutil
 import pycolmap
 import pytest
 
-from drkf_sfm.sfm import camera_model
+from drkf_sfm.sfm import camera_model, focal_trial
 
 from conftest import add_tracks, copy_outputs  # noqa: E402
 
@@ -80,7 +80,7 @@ def test_focal_against_the_exif_prior(caliterra_recon, tmp_path):
 
     out = caliterra_recon["out"]
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
-    table, warnings = camera_model.focal_against_prior(rec, out / "database.db")
+    table, warnings = focal_trial.focal_against_prior(rec, out / "database.db")
     assert warnings == [] and table and all(0.9 < t["ratio"] < 1.1 for t in table.values())
     report = json.loads((out / "report.json").read_text())
     assert report["focal_vs_prior"] == table and "warnings" not in report
@@ -90,7 +90,7 @@ def test_focal_against_the_exif_prior(caliterra_recon, tmp_path):
         cam.params = [p * 0.3 if name in ("f", "fx", "fy") else p
                       for name, p in zip(cam.params_info.split(", "), cam.params)]
         squeezed.cameras[cid] = cam
-    table, warnings = camera_model.focal_against_prior(squeezed, out / "database.db")
+    table, warnings = focal_trial.focal_against_prior(squeezed, out / "database.db")
     assert len(warnings) == len(table) >= 1
     ratio = next(iter(table.values()))["ratio"]
     assert 0.25 < ratio < 0.35
@@ -294,9 +294,10 @@ def test_the_radial_term_stays_free_while_the_focal_is_held(distorted_block, tmp
 
 
 def _block(focal: float, altitude: float, relief: float, tilt_deg: float,
-           seed: int = 0) -> pycolmap.Reconstruction:
+           seed: int = 0, noise_px: float = 0.0) -> pycolmap.Reconstruction:
     """A 4 x 3 block of cameras ``altitude`` m over ground points, its observations exact for
-    ``focal``; ``relief``: the ground's height range (m), ``tilt_deg``: each camera's tilt."""
+    ``focal`` (plus Gaussian ``noise_px``); ``relief``: the ground's height range (m),
+    ``tilt_deg``: each camera's tilt."""
     import cv2
     import numpy as np
 
@@ -311,6 +312,7 @@ def _block(focal: float, altitude: float, relief: float, tilt_deg: float,
         tilt = cv2.Rodrigues(np.radians(tilt_deg) * rng.normal(size=3))[0]
         R = tilt @ np.diag([1.0, -1.0, -1.0])
         uv = np.array(cam.img_from_cam(X @ R.T - R @ c))
+        uv = uv + rng.normal(scale=noise_px, size=uv.shape) if noise_px else uv
         ok = np.flatnonzero((uv > 0).all(1) & (uv[:, 0] < 640) & (uv[:, 1] < 480))
         im = pycolmap.Image(name=f"{i}.jpg", camera_id=1, image_id=i + 1, points2D=pycolmap.Point2DList(
             [pycolmap.Point2D(xy) for xy in uv[ok]]))
@@ -326,19 +328,44 @@ def test_a_focal_the_images_cannot_tell_goes_to_its_exif_prior():
     100 m, so a block mapped at 1.25x its EXIF focal reprojects as well at the prior, which is
     kept."""
     rec = _block(625.0, altitude=125.0, relief=0.0, tilt_deg=0.0)
-    assert camera_model._error(rec) < 1e-6
-    kept, decision = camera_model.focal_at_prior(rec, {1: 500.0})
+    assert focal_trial.mean_error(rec) < 1e-6
+    kept, decision = focal_trial.focal_at_prior(rec, {1: 500.0})
     assert decision["kept"] == "prior" and kept is not rec
     assert kept.cameras[1].mean_focal_length() == pytest.approx(500.0)
-    assert camera_model._error(kept) < 1e-3
-    # within PRIOR_TRIAL_DEVIATION of the prior nothing is tried
-    assert camera_model.focal_at_prior(rec, {1: 600.0}) == (rec, None)
+    assert focal_trial.mean_error(kept) < 1e-3
+    # at its prior nothing is tried
+    assert focal_trial.focal_at_prior(rec, {1: 625.0 * 1.0005}) == (rec, None)
+
+
+def test_a_focal_a_few_per_cent_off_goes_to_its_prior_only_where_the_images_allow_it():
+    """The likelihood-ratio test: over flat ground with 0.5 px of keypoint noise, a block
+    mapped 3 % off its EXIF focal is as consistent with the prior (chi-square within its 95 %
+    quantile), which is kept; with relief and tilt the images fix the focal, and a prior 3 % off
+    is rejected."""
+    flat = _block(515.0, altitude=103.0, relief=0.0, tilt_deg=0.0, noise_px=0.5)
+    kept, decision = focal_trial.focal_at_prior(flat, {1: 500.0})
+    assert decision["kept"] == "prior", decision["reason"]
+    assert decision["chi2"] <= decision["chi2_limit"] == pytest.approx(3.841)
+    assert kept.cameras[1].mean_focal_length() == pytest.approx(500.0)
+    rough = _block(500.0, altitude=100.0, relief=40.0, tilt_deg=8.0, noise_px=0.5)
+    kept, decision = focal_trial.focal_at_prior(rough, {1: 485.0})
+    assert decision["kept"] == "mapped" and kept is rough, decision["reason"]
+    assert decision["chi2"] > 10 * decision["chi2_limit"]
+
+
+def test_squared_residuals_and_chi2_quantiles():
+    """The residuals of an exact block are zero and count two per observation; the quantile
+    table and its Wilson-Hilferty extension meet."""
+    rec = _block(500.0, altitude=100.0, relief=10.0, tilt_deg=2.0)
+    sse, n = focal_trial.squared_residuals(rec)
+    assert sse < 1e-12 and n == 2 * rec.compute_num_observations()
+    assert focal_trial.chi2_95(1) == 3.841 and focal_trial.chi2_95(9) == pytest.approx(16.919, abs=0.05)
 
 
 def test_a_wrong_prior_is_left_alone_where_the_images_tell_the_focal():
     """Relief and tilted views fix the focal: a prior 20 % off costs error and is not kept."""
     rec = _block(500.0, altitude=100.0, relief=40.0, tilt_deg=8.0)
-    kept, decision = camera_model.focal_at_prior(rec, {1: 400.0})
+    kept, decision = focal_trial.focal_at_prior(rec, {1: 400.0})
     assert decision["kept"] == "mapped" and kept is rec
     assert decision["error_at_prior_px"] > 1.5 * decision["error_mapped_px"] + 0.01
     assert rec.cameras[1].mean_focal_length() == pytest.approx(500.0)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import logging
 import math
-from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import pycolmap
@@ -52,20 +51,6 @@ MAX_TANGENTIAL = 0.01  # |p1|, |p2|
 # to 4 decimals in 3-4x the time (caliterra, seneca: docs/results.md "Scale"), and the time
 # grows with the survey: a 2,000-photo model was still refining after 17 minutes.
 FUNCTION_TOLERANCE = 1e-6
-# A mapped focal this far from the EXIF prior is worth a warning: on flat ground focal length
-# and depth trade against each other and the reprojection error cannot tell (a 2,000-photo
-# simulated block once mapped at 0.26x its true focal with 0.23 px: docs/results.md "Speed").
-# The shared surveys map within 2-4 % of their priors.
-MAX_PRIOR_DEVIATION = 0.25
-# A mapped focal further than this from its EXIF prior (beyond a lens's manufacturing tolerance)
-# is tried at the prior, and kept there when the reprojection error rises by at most
-# PRIOR_MAX_COST: over flat ground the images cannot tell the focal from the depth, and the
-# mapper's choice is then arbitrary (a wide-lens survey mapped at 1.23x its true focal with
-# the same error to 1e-4 px, its cameras 1.06 m off; at the prior: 0.15 m). A wrong prior costs
-# error (caliterra with its prior at 0.8x: 0.94 against 0.75 px) and is left alone.
-PRIOR_TRIAL_DEVIATION = 0.10
-PRIOR_MAX_COST = 0.01
-PRIOR_MAX_COST_PX = 0.001  # and this much in any case (an exact model has no error to scale)
 
 
 def convert(cam: pycolmap.Camera, model: str) -> pycolmap.Camera:
@@ -296,76 +281,3 @@ def map_and_refine(map_once: Callable[[Mapping[str, Any] | None], pycolmap.Recon
     stages.data["camera_model"] = decision
     logger.info("[camera] %s kept: %s", decision["kept"], decision["reason"])
     return rec
-
-
-def focal_against_prior(rec: pycolmap.Reconstruction, database_path: str | Path
-                        ) -> tuple[dict[str, dict[str, float]], list[str]]:
-    """Each camera's focal in ``rec`` against its EXIF prior in the database (cameras with
-    no EXIF focal are left out): ({camera id: prior, mapped, ratio}, warning lines)."""
-    with pycolmap.Database.open(str(database_path)) as db:
-        priors = {c.camera_id: c for c in db.read_all_cameras() if c.has_prior_focal_length}
-    table, warnings = {}, []
-    for cid, cam in rec.cameras.items():
-        if cid not in priors:
-            continue
-        f0, f = priors[cid].mean_focal_length(), cam.mean_focal_length()
-        table[str(cid)] = {"prior_px": round(f0, 1), "mapped_px": round(f, 1),
-                           "ratio": round(f / f0, 3)}
-        if abs(f / f0 - 1) > MAX_PRIOR_DEVIATION:
-            warnings.append(
-                f"camera {cid}: the model's focal length is {f:.0f} px, {f / f0:.2f}x its EXIF "
-                f"prior of {f0:.0f} px. Over flat ground focal length and depth can trade "
-                f"against each other, so the model's heights may be scaled. If the EXIF focal is "
-                f"right, map again with it fixed: --mapper-option ba_refine_focal_length=false")
-    return table, warnings
-
-
-def prior_focals(database_path: str | Path) -> dict[int, float]:
-    """Camera id -> EXIF focal prior (px) of the database's cameras that have one."""
-    with pycolmap.Database.open(str(database_path)) as db:
-        return {c.camera_id: c.mean_focal_length() for c in db.read_all_cameras()
-                if c.has_prior_focal_length}
-
-
-def _with_focal(cam: pycolmap.Camera, focal: float) -> pycolmap.Camera:
-    scale = focal / cam.mean_focal_length()
-    params = list(cam.params)
-    for i in cam.focal_length_idxs():
-        params[i] *= scale
-    cam.params = params
-    return cam
-
-
-def _error(rec: pycolmap.Reconstruction) -> float:
-    rec.update_point_3d_errors()
-    return float(rec.compute_mean_reprojection_error())
-
-
-def focal_at_prior(rec: pycolmap.Reconstruction, priors: Mapping[int, float]
-                   ) -> tuple[pycolmap.Reconstruction, dict[str, Any] | None]:
-    """``rec``, or a copy with the focals that are more than PRIOR_TRIAL_DEVIATION from their
-    EXIF ``priors`` set to them and adjusted with the focals fixed, when that costs at most
-    PRIOR_MAX_COST of reprojection error; and the decision (None: no focal that far)."""
-    off = {cid: priors[cid] for cid, cam in rec.cameras.items()
-           if cid in priors and abs(cam.mean_focal_length() / priors[cid] - 1) > PRIOR_TRIAL_DEVIATION}
-    if not off or rec.num_reg_images() < 2:
-        return rec, None
-    before = _error(rec)
-    trial = pycolmap.Reconstruction(rec)
-    for cid, focal in off.items():
-        trial.cameras[cid] = _with_focal(trial.cameras[cid], focal)
-    opts = _options(FUNCTION_TOLERANCE)
-    opts.refine_focal_length = opts.refine_principal_point = False
-    pycolmap.bundle_adjustment(trial, opts)
-    after = _error(trial)
-    kept = after <= (1 + PRIOR_MAX_COST) * before + PRIOR_MAX_COST_PX
-    decision = {"cameras": {str(cid): {"mapped_px": round(rec.cameras[cid].mean_focal_length(), 1),
-                                       "prior_px": round(focal, 1)} for cid, focal in off.items()},
-                "error_mapped_px": round(before, 4), "error_at_prior_px": round(after, 4),
-                "kept": "prior" if kept else "mapped",
-                "reason": (f"at the EXIF focal the reprojection error is {after:.4f} px against "
-                           f"{before:.4f} as mapped: " +
-                           ("the images do not tell the focal, so the prior's is kept" if kept else
-                            f"more than {PRIOR_MAX_COST:.0%} worse, so the mapped focal is kept"))}
-    logger.info("[camera] focal at its EXIF prior: %s", decision["reason"])
-    return (trial if kept else rec), decision

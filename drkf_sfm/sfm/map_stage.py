@@ -20,7 +20,7 @@ import pycolmap
 
 from .. import export
 from . import camera_model as camera_models
-from . import database, georef, mapping, report, verdict
+from . import database, focal_trial, georef, mapping, report, verdict
 from . import rolling_shutter as rolling
 from .stages import Stages
 
@@ -90,15 +90,15 @@ class _Stage:
         if rec is not None and auto and mapping.user_focal_choice(a.options) is None \
                 and not self.deadline.passed():
             t1 = time.perf_counter()
-            rec, decision = camera_models.focal_at_prior(
-                rec, camera_models.prior_focals(self.database_path))
+            rec, decision = focal_trial.focal_at_prior(
+                rec, focal_trial.prior_focals(self.database_path))
             if decision is not None:
                 timer.data["focal_at_prior"] = decision
             timer.add("camera_model", time.perf_counter() - t1)
         if rec is not None and (auto or self.readout_s > 0):
             mapping.write_model(rec, a.model_dir)  # the refined lens, the corrected model
         if rec is not None:
-            table, warnings = camera_models.focal_against_prior(rec, self.database_path)
+            table, warnings = focal_trial.focal_against_prior(rec, self.database_path)
             if "warning" in timer.data.get("camera_model", {}):  # a held focal not re-mapped
                 warnings.insert(0, timer.data["camera_model"]["warning"])
             timer.data["focal_vs_prior"] = table
