@@ -178,6 +178,26 @@ def plot_curve(csv_path: Path, png_path: Path) -> None:
     fig.tight_layout(); fig.savefig(png_path, dpi=110); plt.close(fig)
 
 
+def plot_comparison(curves: dict[str, Path], png_path: Path, last_step: int | None = None) -> None:
+    """Held-out MMA@3 (upright dashed, rotated solid) of several runs' ``curve.csv`` against
+    iterations, up to ``last_step``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for i, (label, path) in enumerate(curves.items()):
+        with open(path) as f:
+            rows = [r for r in csv.DictReader(f) if last_step is None or int(r["step"]) <= last_step]
+        steps = [int(r["step"]) for r in rows]
+        for key, style in (("kp_mma3_rotated", "-"), ("kp_mma3_upright", "--")):
+            ax.plot(steps, [float(r[key]) for r in rows], style, color=f"C{i}", marker="o", ms=3,
+                    label=f"{label}, {key.rsplit('_', 1)[1]}")
+    ax.set_xlabel("iteration"); ax.set_ylabel("held-out keypoint MMA@3"); ax.grid(alpha=0.3)
+    ax.legend(fontsize=8); ax.set_title("steerable against invariant student, same teacher")
+    fig.tight_layout(); fig.savefig(png_path, dpi=110); plt.close(fig)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--recipe", choices=list(RECIPES), default="cpu")

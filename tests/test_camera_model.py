@@ -353,6 +353,25 @@ def test_a_focal_a_few_per_cent_off_goes_to_its_prior_only_where_the_images_allo
     assert decision["chi2"] > 10 * decision["chi2_limit"]
 
 
+def test_a_diverged_adjustment_at_the_prior_keeps_the_mapped_focal(monkeypatch):
+    """A broken model's adjustment at the prior can blow up (1e154 px on a simulated survey
+    whose strips did not join): the mapped focal stays, and the report holds no NaN."""
+    rec = _block(625.0, altitude=125.0, relief=0.0, tilt_deg=0.0)
+    real = focal_trial.squared_residuals
+    calls = []
+
+    def blown(r):
+        calls.append(1)
+        sse, n = real(r)
+        return (float("inf"), n) if len(calls) == 2 else (sse, n)  # the second is the held one
+
+    monkeypatch.setattr(focal_trial, "squared_residuals", blown)
+    kept, decision = focal_trial.focal_at_prior(rec, {1: 500.0})
+    assert kept is rec and decision["kept"] == "mapped" and decision["chi2"] is None
+    assert "diverged" in decision["reason"]
+    json.dumps(decision, allow_nan=False)
+
+
 def test_squared_residuals_and_chi2_quantiles():
     """The residuals of an exact block are zero and count two per observation; the quantile
     table and its Wilson-Hilferty extension meet."""

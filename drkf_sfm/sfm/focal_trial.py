@@ -149,10 +149,13 @@ def focal_at_prior(rec: pycolmap.Reconstruction, priors: Mapping[int, float]
     chi2, limit = (sse_held - sse_free) / variance, chi2_95(len(off))
     before, after = mean_error(free), mean_error(held)
     far = any(abs(rec.cameras[cid].mean_focal_length() / f - 1) > PRIOR_TRIAL_DEVIATION for cid, f in off.items())
-    consistent = chi2 <= limit
-    cheap = far and after <= (1 + PRIOR_MAX_COST) * before + PRIOR_MAX_COST_PX
+    finite = math.isfinite(chi2) and math.isfinite(before) and math.isfinite(after)
+    consistent = finite and chi2 <= limit
+    cheap = finite and far and after <= (1 + PRIOR_MAX_COST) * before + PRIOR_MAX_COST_PX
     kept = consistent or cheap
-    if consistent:
+    if not finite:  # an adjustment of a broken model diverged: nothing to compare
+        why = "an adjustment diverged, so the mapped focal is kept"
+    elif consistent:
         why = f"within the {limit:.2f} of chi-square at 95 %: the images do not tell the focal, so the prior's is kept"
     elif cheap:
         why = (f"beyond {limit:.2f}, but the mapped focal is more than {PRIOR_TRIAL_DEVIATION:.0%} off its "
@@ -161,9 +164,11 @@ def focal_at_prior(rec: pycolmap.Reconstruction, priors: Mapping[int, float]
         why = f"beyond the {limit:.2f} of chi-square at 95 %: the images tell the focal, so the mapped one is kept"
     decision = {"cameras": {str(cid): {"mapped_px": round(rec.cameras[cid].mean_focal_length(), 1),
                                        "prior_px": round(focal, 1)} for cid, focal in off.items()},
-                "error_mapped_px": round(before, 4), "error_at_prior_px": round(after, 4),
-                "chi2": round(chi2, 2), "chi2_limit": limit, "kept": "prior" if kept else "mapped",
+                "error_mapped_px": round(before, 4) if finite else None,
+                "error_at_prior_px": round(after, 4) if finite else None,
+                "chi2": round(chi2, 2) if finite else None, "chi2_limit": limit, "kept": "prior" if kept else "mapped",
                 "reason": (f"at the EXIF focal the squared reprojection error rises by {chi2:.1f} "
-                           f"times its variance ({after:.4f} px against {before:.4f}), {why}")}
+                           f"times its variance ({after:.4f} px against {before:.4f}), {why}"
+                           if finite else f"at the EXIF focal {why}")}
     logger.info("[camera] focal at its EXIF prior: %s", decision["reason"])
     return (held if kept else rec), decision
