@@ -40,6 +40,9 @@ CHI2_95 = (3.841, 5.991, 7.815, 9.488, 11.070, 12.592, 14.067, 15.507)
 # The residuals' standard deviation is never taken below this (px): an exact synthetic model has
 # none, and no detector locates its keypoints better.
 SIGMA_FLOOR_PX = 0.1
+# A rise this many times the limit against the model as mapped is a rejection without the free
+# adjustment (the simulated surveys' rises against the mapped model were within -6 to 5)
+QUICK_REJECT = 10.0
 # Beyond a lens's manufacturing tolerance a mapped focal is implausible, and the prior is also kept
 # when it costs at most PRIOR_MAX_COST of mean reprojection error (a wide-lens survey once mapped
 # at 1.23x its true focal with the same error to 1e-4 px, its cameras 1.06 m off; at the prior:
@@ -142,11 +145,18 @@ def focal_at_prior(rec: pycolmap.Reconstruction, priors: Mapping[int, float]
            if cid in priors and abs(cam.mean_focal_length() / priors[cid] - 1) > PRIOR_TRIAL_MIN}
     if not off or rec.num_reg_images() < 2:
         return rec, None
-    free, held = _adjusted(rec, None), _adjusted(rec, off)
-    (sse_free, n), (sse_held, _) = squared_residuals(free), squared_residuals(held)
+    held, limit = _adjusted(rec, off), chi2_95(len(off))
+    (sse_free, n), (sse_held, _) = squared_residuals(rec), squared_residuals(held)
     dof = max(n - 3 * rec.num_points3D() - 6 * rec.num_reg_images(), 1)
+    free = rec
+    # Against the model as mapped (already adjusted) the rise is known to a few units; only a
+    # rise near the limit needs the free adjustment from the same start (half the time saved
+    # where relief fixes the focal: real surveys rise by thousands)
+    if (sse_held - sse_free) / max(sse_free / dof, SIGMA_FLOOR_PX ** 2) <= QUICK_REJECT * limit:
+        free = _adjusted(rec, None)
+        sse_free, _ = squared_residuals(free)
     variance = max(sse_free / dof, SIGMA_FLOOR_PX ** 2)
-    chi2, limit = (sse_held - sse_free) / variance, chi2_95(len(off))
+    chi2 = (sse_held - sse_free) / variance
     before, after = mean_error(free), mean_error(held)
     far = any(abs(rec.cameras[cid].mean_focal_length() / f - 1) > PRIOR_TRIAL_DEVIATION for cid, f in off.items())
     finite = math.isfinite(chi2) and math.isfinite(before) and math.isfinite(after)
