@@ -91,7 +91,8 @@ def insane(before: pycolmap.Camera, after: pycolmap.Camera,
     return None
 
 
-def _options(function_tolerance: float) -> pycolmap.BundleAdjustmentOptions:
+def adjustment_options(function_tolerance: float) -> pycolmap.BundleAdjustmentOptions:
+    """Bundle-adjustment options of the lens and focal trials: quiet, stopping at ``function_tolerance``."""
     opts = pycolmap.BundleAdjustmentOptions()
     opts.print_summary = False
     opts.ceres.solver_options.function_tolerance = function_tolerance
@@ -107,7 +108,7 @@ def adjust_poses(rec: pycolmap.Reconstruction) -> None:
     """Bundle-adjust poses and points of ``rec`` in place, every camera as it is: the model as
     mapped, adjusted as a whole (a hierarchical merge never was), so that the lens trial is
     judged against it and not credited with the joint adjustment."""
-    opts = _options(FUNCTION_TOLERANCE)
+    opts = adjustment_options(FUNCTION_TOLERANCE)
     opts.refine_focal_length = opts.refine_extra_params = opts.refine_principal_point = False
     pycolmap.bundle_adjustment(rec, opts)
 
@@ -120,7 +121,7 @@ def adjust_lens(trial: pycolmap.Reconstruction,
     exact EXIF focal came out at 1.08x, its ground 8 m too far, at the same error (0.2293 px).
     With the distortion fitted first the focal stays where the images put it (there: exact);
     on caliterra both end at the same lens (docs/results.md, "Camera refinement")."""
-    opts = _options(function_tolerance)
+    opts = adjustment_options(function_tolerance)
     opts.refine_focal_length = False
     pycolmap.bundle_adjustment(trial, opts)
     opts.refine_focal_length = True

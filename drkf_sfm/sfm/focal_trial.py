@@ -24,7 +24,7 @@ from typing import Any, Mapping
 import numpy as np
 import pycolmap
 
-from .camera_model import FUNCTION_TOLERANCE, _options
+from .camera_model import FUNCTION_TOLERANCE, adjustment_options
 
 logger = logging.getLogger(__name__)
 
@@ -125,7 +125,7 @@ def _adjusted(rec: pycolmap.Reconstruction, focals: Mapping[int, float] | None) 
     """A copy of ``rec`` bundle-adjusted, its principal points fixed; with ``focals`` those
     cameras' focals are set to them and held."""
     out = pycolmap.Reconstruction(rec)
-    opts = _options(FUNCTION_TOLERANCE)
+    opts = adjustment_options(FUNCTION_TOLERANCE)
     opts.refine_principal_point = False
     if focals:
         for cid, focal in focals.items():
@@ -141,24 +141,28 @@ def focal_at_prior(rec: pycolmap.Reconstruction, priors: Mapping[int, float]
     the images are consistent with the priors (the module's test), or, for a focal more than
     PRIOR_TRIAL_DEVIATION off, when that costs at most PRIOR_MAX_COST of reprojection error;
     and the decision (None: every focal is at its prior)."""
-    off = {cid: priors[cid] for cid, cam in rec.cameras.items()
-           if cid in priors and abs(cam.mean_focal_length() / priors[cid] - 1) > PRIOR_TRIAL_MIN}
+    deviation = {cid: abs(cam.mean_focal_length() / priors[cid] - 1)
+                 for cid, cam in rec.cameras.items() if cid in priors}
+    off = {cid: priors[cid] for cid, d in deviation.items() if d > PRIOR_TRIAL_MIN}
     if not off or rec.num_reg_images() < 2:
         return rec, None
     held, limit = _adjusted(rec, off), chi2_95(len(off))
     (sse_free, n), (sse_held, _) = squared_residuals(rec), squared_residuals(held)
     dof = max(n - 3 * rec.num_points3D() - 6 * rec.num_reg_images(), 1)
+
+    def rise(sse_free: float) -> float:  # in units of the residuals' variance
+        return (sse_held - sse_free) / max(sse_free / dof, SIGMA_FLOOR_PX ** 2)
+
     free = rec
     # Against the model as mapped (already adjusted) the rise is known to a few units; only a
     # rise near the limit needs the free adjustment from the same start (half the time saved
     # where relief fixes the focal: real surveys rise by thousands)
-    if (sse_held - sse_free) / max(sse_free / dof, SIGMA_FLOOR_PX ** 2) <= QUICK_REJECT * limit:
+    if rise(sse_free) <= QUICK_REJECT * limit:
         free = _adjusted(rec, None)
         sse_free, _ = squared_residuals(free)
-    variance = max(sse_free / dof, SIGMA_FLOOR_PX ** 2)
-    chi2 = (sse_held - sse_free) / variance
+    chi2 = rise(sse_free)
     before, after = mean_error(free), mean_error(held)
-    far = any(abs(rec.cameras[cid].mean_focal_length() / f - 1) > PRIOR_TRIAL_DEVIATION for cid, f in off.items())
+    far = any(deviation[cid] > PRIOR_TRIAL_DEVIATION for cid in off)
     finite = math.isfinite(chi2) and math.isfinite(before) and math.isfinite(after)
     consistent = finite and chi2 <= limit
     cheap = finite and far and after <= (1 + PRIOR_MAX_COST) * before + PRIOR_MAX_COST_PX

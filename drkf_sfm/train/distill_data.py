@@ -79,6 +79,8 @@ class DistillPairs(HomographyPairs):
             raise ValueError("invariant targets are the steerer's group average: give a steerer")
         self.store, self.scales, self.max_targets = store, tuple(scales), max_targets
         self.steerer, self.invariant = steerer, invariant
+        # mean_k S_k, once: the invariant target is this matrix applied to the teacher's descriptor
+        self._group_average = steerer.matrices.mean(0) if invariant else None
         missing = [(i, s) for i, img in enumerate(images) for s in self.scales if not store.has(img, s)]
         if missing:
             raise FileNotFoundError(
@@ -113,7 +115,7 @@ class DistillPairs(HomographyPairs):
         kp_out[:k], desc[:k], valid[:k] = q[keep], t["descriptors"][keep], True
         turn = 0
         if self.invariant:
-            mean = np.einsum("kij,nj->ni", self.steerer.matrices, desc[:k]) / self.steerer.order
+            mean = desc[:k] @ self._group_average.T
             desc[:k] = mean / np.linalg.norm(mean, axis=1, keepdims=True).clip(1e-8)
         elif self.steerer is not None:
             turn = turn_step(local_rotation_deg(H, centre), self.steerer.order)
