@@ -24,7 +24,10 @@
    in bfloat16 autocast on batches made ahead by worker processes, its schedule's length fitted
    after 20 timed iterations to what is left of ``--minutes`` (10), the final validation and
    ship included. Re-running resumes the schedule it fitted.
-6. ``--objective invariant`` (the comparison, never shipped): the same run but with v2's
+6. ``--from-shipped --widen 2`` (the capacity comparison, never shipped): the same continued run
+   on the shipped network widened 2x without changing its outputs (``models.widen``), in
+   ``runs/v3/drkf-v3-x2-from-<step>``; the plain ``--from-shipped`` run is its 1x control.
+7. ``--objective invariant`` (the comparison, never shipped): the same run but with v2's
    rotation-invariant objective on the same teacher, each view's target being the steerer's group
    average (``train.distill_data``) and InfoNCE unsteered, in ``runs/v3/drkf-v3-invariant``;
    validated with plain mutual NN, as an invariant descriptor is matched.
@@ -44,6 +47,7 @@ from pathlib import Path
 import torch
 
 from drkf_sfm.models import WEIGHTS_DIR, load_model, save_model
+from drkf_sfm.models.widen import widen
 from drkf_sfm.steerers import STEERERS_DIR, resolve
 from drkf_sfm.train.data import default_train_dirs
 from drkf_sfm.train.recipe import hardware, prepare, run_stage, update_card
@@ -134,12 +138,13 @@ def shipped_entry() -> dict:
         return {}
 
 
-def continue_from_shipped(output: Path, iterations: int) -> tuple[str, Path, int, str]:
+def continue_from_shipped(output: Path, iterations: int, widen_by: int = 1) -> tuple[str, Path, int, str]:
     """The continued run: its folder name, a frozen copy of the weights it starts from (shipping
     overwrites the package's file during the run), their step, and the card's ``init`` label.
     An unfinished continued run is resumed, even after it has shipped; a finished one is
-    continued in turn from what ships now."""
-    record = output / "continued.json"
+    continued in turn from what ships now. ``widen_by`` > 1: the copy is the shipped network
+    widened that many times (``models.widen``: the same function, more channels)."""
+    record = output / ("continued.json" if widen_by == 1 else f"continued-x{widen_by}.json")
     if record.is_file():
         last = json.loads(record.read_text())
         ckpt = output / last["run"] / "checkpoint.pt"
@@ -152,10 +157,17 @@ def continue_from_shipped(output: Path, iterations: int) -> tuple[str, Path, int
     if not entry or not (WEIGHTS_DIR / f"{NAME}.pt").is_file():
         sys.exit(f"--from-shipped: no {NAME} weights ship in {WEIGHTS_DIR}; train without it first")
     start = int(entry["step"])
-    run, init = f"{NAME}-from-{start}", output / f"{NAME}-step{start}.pt"
+    wide = f"-x{widen_by}" if widen_by > 1 else ""
+    run, init = f"{NAME}{wide}-from-{start}", output / f"{NAME}{wide}-step{start}.pt"
     output.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(WEIGHTS_DIR / f"{NAME}.pt", init)
-    last = {"run": run, "init": str(init), "start": start, "label": f"{NAME} step {start} (continued)"}
+    label = f"{NAME} step {start} (continued)"
+    if widen_by > 1:
+        model = load_model(str(WEIGHTS_DIR / f"{NAME}.pt"))
+        save_model(widen(model, widen_by), init, model.meta)
+        label = f"{NAME} step {start} widened {widen_by}x (continued)"
+    else:
+        shutil.copyfile(WEIGHTS_DIR / f"{NAME}.pt", init)
+    last = {"run": run, "init": str(init), "start": start, "label": label}
     record.write_text(json.dumps(last, indent=2) + "\n")
     return run, init, start, last["label"]
 
@@ -212,6 +224,9 @@ def main() -> None:
                    help="continue from the shipped drkf-v3 weights (a warm restart of --iterations more steps)")
     p.add_argument("--objective", choices=("steerable", "invariant"), default="steerable",
                    help="invariant: v2's objective on the same targets, for comparison (never ships)")
+    p.add_argument("--widen", type=int, default=1, metavar="F",
+                   help="with --from-shipped: continue the shipped network widened F times (the "
+                        "capacity comparison; never ships)")
     p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3; 5e-4 with --from-shipped)")
     args = p.parse_args()
     t0 = time.time()
@@ -224,6 +239,8 @@ def main() -> None:
         sys.exit(f"--recipe {args.recipe} --device {args.device}: no CUDA GPU here; "
                  "the cpu recipe is the one for this machine (or --device cpu)")
     invariant = args.objective == "invariant"
+    if args.widen > 1 and not args.from_shipped:
+        sys.exit("--widen continues the shipped weights: add --from-shipped")
     if args.from_shipped and invariant:
         sys.exit("--objective invariant starts from drkf (v2), as the steerable run did: drop --from-shipped")
     train_images, val_images, _, store = prepare(args.output, recipe["threads"],
@@ -241,13 +258,16 @@ def main() -> None:
         common["time_limit_s"] = left
     init, start, label, run = WEIGHTS_DIR / "drkf.pt", 0, "drkf (v2)", NAME
     if args.from_shipped:
-        run, init, start, label = continue_from_shipped(args.output, recipe["iterations"])
+        run, init, start, label = continue_from_shipped(args.output, recipe["iterations"], args.widen)
+        args.ship = args.ship and args.widen == 1
     if invariant:
         run, args.ship = f"{NAME}-invariant", False
     lr = args.lr or (5e-4 if args.from_shipped else 1e-3)
     student = {"teacher_targets": str(store.root), "teacher_steerer": STEERER, "desc_head": "point",
                "w_loc": 1.0, "fusion": "learned", "lr": lr, "init": str(init),
                "teacher_invariant": invariant}
+    if args.widen > 1:
+        student["stages"] = [list(st) for st in load_model(str(init)).cfg.stages]
     shipper = Shipper(args.output / run, val_images, recipe, args, args.ship, start=start, init=label,
                       steered=not invariant)
     weights = run_stage(run, "drkf-peer", args.output, common, train_images,

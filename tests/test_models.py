@@ -254,3 +254,28 @@ def test_quadratic_refinement_finds_the_peak_of_a_parabola_and_extraction_takes_
     torch.testing.assert_close(out[0]["keypoints"], peak, atol=1e-4, rtol=0)
     with pytest.raises(ValueError, match="subpixel"):
         extract_keypoints(scores[None, None], dense, max_keypoints=1, subpixel="cubic")
+
+
+@pytest.mark.parametrize("train_mode", [False, True])
+def test_widened_network_computes_the_same_and_can_use_its_new_channels(train_mode):
+    """widen(): 2x the channels at every scale, the same scores and descriptors (eval-mode BN and
+    batch statistics alike); the weights that read the new channels get a gradient at once."""
+    from drkf_sfm.models.widen import widen
+
+    narrow = randomize_bn(build_model("base", desc_head="point")).eval()
+    wide = widen(narrow, 2)
+    assert [c for c, _ in wide.cfg.stages] == [2 * c for c, _ in narrow.cfg.stages]
+    assert sum(p.numel() for p in wide.parameters()) > 2 * sum(p.numel() for p in narrow.parameters())
+    x, xy = torch.rand(2, 1, 61, 90), torch.rand(2, 40, 2) * torch.tensor([89.0, 60.0])
+    narrow.train(train_mode), wide.train(train_mode)
+    a, b = narrow.dense(x), wide.dense(x)
+    torch.testing.assert_close(b["logits"], a["logits"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(b["descriptors"], a["descriptors"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(b["describe"](xy), a["describe"](xy), atol=1e-5, rtol=0)
+    (b["logits"].square().mean() + b["describe"](xy)[:, :3].sum()).backward()
+    c_last = narrow.cfg.stages[-1][0]
+    assert wide.detector.weight.grad[:, c_last:].abs().sum() > 0
+    c_first = narrow.cfg.stages[0][0]
+    assert wide.fine[0].conv.weight.grad[:, c_first:].abs().sum() > 0
+    with pytest.raises(ValueError, match="deployed"):
+        widen(build_model("rkf"), 2)

@@ -209,6 +209,33 @@ def test_v3_continues_from_the_shipped_weights_and_resumes_that_run(tmp_path, mo
     assert (run2, start2) == ("drkf-v3-from-1550", 1550) and init2.read_bytes() == b"step 1550"
 
 
+def test_v3_widened_run_starts_from_the_shipped_network_widened_in_its_own_run(tmp_path, monkeypatch):
+    """--from-shipped --widen 2: a frozen widened copy of what ships (same outputs, 2x channels),
+    in its own run folder and record, so the 1x control beside it is not disturbed."""
+    from conftest import load_pipeline
+
+    from drkf_sfm.models import build_model, load_model, save_model
+
+    v3 = load_pipeline("train_drkf_v3")
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    monkeypatch.setattr(v3, "WEIGHTS_DIR", weights)
+    shipped = build_model("base", desc_head="point")
+    save_model(shipped, weights / "drkf-v3.pt", {"step": 3000})
+    card = {"weights": {"drkf-v3": {"step": 3000, "validation": {"kp_mma3_rotated": 0.5}}}}
+    (weights / "MODEL_CARD.json").write_text(json.dumps(card))
+    runs = tmp_path / "runs"
+    run, init, start, label = v3.continue_from_shipped(runs, iterations=100, widen_by=2)
+    assert (run, start) == ("drkf-v3-x2-from-3000", 3000) and "widened 2x" in label
+    assert (runs / "continued-x2.json").is_file() and not (runs / "continued.json").exists()
+    wide = load_model(str(init))
+    assert [c for c, _ in wide.cfg.stages] == [2 * c for c, _ in shipped.cfg.stages]
+    x = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(wide.dense(x)["logits"], shipped.eval().dense(x)["logits"], atol=1e-5, rtol=0)
+    assert v3.continue_from_shipped(runs, iterations=100)[0] == "drkf-v3-from-3000"
+
+
 def test_loader_workers_make_the_same_batches_as_the_loop(tmp_path):
     """Batches made ahead by worker processes are the loop's own, step by step, so a run with
     a loader trains on exactly the data of one without."""

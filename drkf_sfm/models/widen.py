@@ -1,0 +1,59 @@
+"""Widen a trained network without changing what it computes (the capacity experiment of DRKF v3).
+
+``widen(model, 2)`` gives a copy of a deployed network with twice the channels at every scale
+whose outputs are exactly the narrow network's: each old channel keeps its weights, each new
+one starts from the usual random init, and every weight from a new channel into an old one (or
+into a head) is zero. So the new channels compute but feed nothing yet; the heads' weights on
+them get a gradient at the first step, and training grows into them from the narrow network's
+function instead of from scratch. Duplicating channels (Net2Net's wider operator) would also
+be exact, but the copies would get the same update under Adam and stay copies.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+
+from .network import DRKFNet, NetConfig
+
+
+def widen(model: DRKFNet, factor: int = 2, seed: int = 0) -> DRKFNet:
+    """A ``factor``-times wider copy of the deployed (``base``) ``model`` with the same outputs."""
+    if model.cfg.variant != "base":
+        raise ValueError("widen a deployed network (model.deploy()), not an RKF one")
+    if factor < 1:
+        raise ValueError(f"factor must be >= 1, got {factor}")
+    cfg = copy.deepcopy(model.cfg)
+    cfg.stages = [(c * factor, n) for c, n in model.cfg.stages]
+    torch.manual_seed(seed)
+    wide = DRKFNet(NetConfig(**cfg.to_dict())).to(next(model.parameters()).device)
+    narrow, target = model.state_dict(), wide.state_dict()
+    with torch.no_grad():
+        for name, w in target.items():
+            old = narrow[name]
+            if name == "point_head.mlp.0.weight":
+                _widen_point_input(w, old, model, wide)
+            elif w.dim() == 0 or w.shape == old.shape:
+                w.copy_(old)
+            elif w.dim() == 1:  # batch norm of a widened convolution: old channels first
+                w[: old.shape[0]].copy_(old)
+            else:  # (C_out, C_in, ...): old outputs read only old inputs
+                co, ci = old.shape[:2]
+                w[:co, ci:].zero_()
+                w[:co, :ci].copy_(old)
+    wide.load_state_dict(target)
+    wide.meta = dict(getattr(model, "meta", {}), widened_from=[list(s) for s in model.cfg.stages])
+    return wide.eval()
+
+
+def _widen_point_input(w: torch.Tensor, old: torch.Tensor, model: DRKFNet, wide: DRKFNet) -> None:
+    """The point head's first layer reads, per scale, channel c's samples at ``c * K + k``
+    (``PointHead.forward``): map each scale's block to its place in the wider input."""
+    head = model.point_head
+    w.zero_()
+    src = dst = 0
+    for i, ((c_old, _), (c_new, _)) in enumerate(zip(model.cfg.stages, wide.cfg.stages)):
+        k = getattr(head, f"offsets{i}").shape[0]
+        w[:, dst: dst + c_old * k].copy_(old[:, src: src + c_old * k])
+        src, dst = src + c_old * k, dst + c_new * k
