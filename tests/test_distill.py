@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from drkf_sfm.models import build_model
+from drkf_sfm.train.data import batch
 from drkf_sfm.train.distill_data import DistillPairs, local_scale, scale_matrix
 from drkf_sfm.train.loop import TrainConfig, Trainer
 from drkf_sfm.train.losses import keypoint_map, teacher_descriptor_loss, teacher_score_loss, warp_points
@@ -112,6 +113,39 @@ def test_peer_distillation_stage_trains(store, tmp_path):
     with torch.no_grad():
         after = tr.losses(0)["dis_desc"].item()
     assert after < before
+
+
+def test_peer_losses_do_not_depend_on_empty_teacher_slots(store, tmp_path):
+    """The trainer drops teacher slots no image of the batch fills (they only cost time): the
+    same batch with extra empty slots gives the same losses and gradients."""
+    images, store = store
+    cfg = TrainConfig(stage="drkf-peer", output=str(tmp_path / "run"), iterations=2, batch_size=2,
+                      crop=64, threads=1, teacher_targets=str(store.root), desc_head="point", w_loc=1.0)
+    tr = Trainer(cfg, images=images)
+    tr.model.eval()  # batch statistics would differ between the two passes' BN updates otherwise
+    items = list(batch(tr.data, 0, 2))
+    padded = list(items)
+    for k in (5, 9):  # kp, desc, valid of each view: 7 empty slots more
+        kp, desc, valid = items[k:k + 3]
+        padded[k:k + 3] = [torch.cat([kp, torch.full((2, 7, 2), 30.0)], 1),
+                           torch.cat([desc, torch.ones(2, 7, desc.shape[-1])], 1),
+                           torch.cat([valid, torch.zeros(2, 7, dtype=torch.bool)], 1)]
+
+    def run(batch_items):
+        tr.model.zero_grad(set_to_none=True)
+        terms = tr._peer_losses(*batch_items)
+        terms["total"].backward()
+        return ({k: v.item() for k, v in terms.items()},
+                [p.grad.clone() for p in tr.model.parameters() if p.grad is not None])
+
+    from drkf_sfm.train.loop import _filled
+
+    for k in (5, 9):  # what reaches the point head is the same either way
+        assert all(torch.equal(x, y) for x, y in zip(_filled(*items[k:k + 3]), _filled(*padded[k:k + 3])))
+    (a, ga), (b, gb) = run(items), run(padded)
+    assert a == pytest.approx(b, rel=1e-6, abs=1e-7)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-7)
 
 
 # --- DRKF v3: the upright peer teacher, steered targets, the steered student -----------------

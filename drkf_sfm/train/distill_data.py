@@ -91,7 +91,10 @@ class DistillPairs(HomographyPairs):
     def _targets(self, i: int, s: float) -> dict:
         key = (i, s)
         if key not in self._cache:  # all of them fit in memory (about 6 MB per photo and scale)
-            self._cache[key] = self.store.load(self.images[i], s)
+            t = self.store.load(self.images[i], s)
+            # stored as float16; converted once here, not for every view that warps the map
+            t["scores"] = t["scores"].astype(np.float32)
+            self._cache[key] = t
         return self._cache[key]
 
     def _view_targets(self, i: int, H: np.ndarray, mask: np.ndarray):
@@ -122,7 +125,7 @@ class DistillPairs(HomographyPairs):
             if turn:
                 steered = desc[:k] @ self.steerer.matrices[turn].T
                 desc[:k] = steered / np.linalg.norm(steered, axis=1, keepdims=True).clip(1e-8)
-        score = cv2.warpPerspective(t["scores"].astype(np.float32), Hl, (c, c), flags=cv2.INTER_LINEAR)
+        score = cv2.warpPerspective(t["scores"], Hl, (c, c), flags=cv2.INTER_LINEAR)
         return kp_out, desc, valid, score * mask, turn
 
     def __getitem__(self, index: int):

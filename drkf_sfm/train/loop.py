@@ -20,7 +20,7 @@ import torch
 from tqdm import tqdm
 
 from ..atomic import atomic_path
-from ..models import MOFA, RKFConv2d, build_model, load_model, save_model
+from ..models import MOFA, DRKFNet, RKFConv2d, build_model, load_model, save_model
 from . import budget
 from .data import HomographyPairs, batch, default_train_dirs, load_images
 from .distill_data import DistillPairs
@@ -166,17 +166,19 @@ class Trainer:
         warm = min(1.0, (step + 1) / 100)  # short warm-up: BN statistics settle first
         return warm * 0.5 * (1 + math.cos(math.pi * min(step, self.cfg.iterations) / self.cfg.iterations))
 
-    def _dense(self, net: torch.nn.Module, images: torch.Tensor) -> dict:
+    def _dense(self, net: torch.nn.Module, images: torch.Tensor, grid: bool = True) -> dict:
         """``net.dense(images)``; with ``amp`` the network runs in bfloat16 autocast and hands
-        back float32 maps and descriptors, so the losses (InfoNCE logits, softmaxes) stay float32."""
+        back float32 maps and descriptors, so the losses (InfoNCE logits, softmaxes) stay float32.
+        ``grid=False``: no descriptor per cell (the point head's costs per point)."""
+        kw = {"grid": grid} if isinstance(net, DRKFNet) else {}
         if not self.cfg.amp:
-            return net.dense(images)
+            return net.dense(images, **kw)
 
         def autocast():
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
 
         with autocast():
-            out = net.dense(images)
+            out = net.dense(images, **kw)
         full = {k: v.float() if torch.is_tensor(v) else v for k, v in out.items()}
         if "describe" in out:
             def describe(xy: torch.Tensor, fn=out["describe"]) -> torch.Tensor:
@@ -224,8 +226,13 @@ class Trainer:
         score softmax). With a steerer, InfoNCE compares view 0 steered by the views' relative
         step with view 1."""
         cfg = self.cfg
-        # one pass per view: each output's ``describe`` then covers exactly its own batch
-        out0, out1 = self._dense(self.model, img0), self._dense(self.model, img1)
+        # teacher keypoint slots that no view of the batch fills (padding) cost the point head
+        # as much as real ones: drop them (the losses mask them out anyway)
+        kp0, desc0, valid0 = _filled(kp0, desc0, valid0)
+        kp1, desc1, valid1 = _filled(kp1, desc1, valid1)
+        # one pass per view: each output's ``describe`` then covers exactly its own batch; only
+        # view 0's cell descriptors enter a loss (view 1 is described at the correspondences)
+        out0, out1 = self._dense(self.model, img0), self._dense(self.model, img1, grid=False)
         steer = None
         if self.steerer is not None and not cfg.teacher_invariant:
             steer = self._steer[(turn1 - turn0) % self.steerer.order]
@@ -265,6 +272,12 @@ class Trainer:
         self.opt.load_state_dict(state["opt"])
         self.sched.load_state_dict(state["sched"])
         self.step_idx = state["step"]
+
+
+def _filled(kp: torch.Tensor, desc: torch.Tensor, valid: torch.Tensor):
+    """The teacher slots (B, K, ...) that at least one image of the batch fills."""
+    cols = valid.any(0)
+    return kp[:, cols], desc[:, cols], valid[:, cols]
 
 
 def _save_checkpoint(trainer: Trainer, path: Path) -> None:
