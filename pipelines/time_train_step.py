@@ -1,0 +1,70 @@
+"""Time one iteration of the CPU distillation recipe with whichever ``drkf_sfm`` is imported.
+
+    python pipelines/time_train_step.py [--steerer aliked-n16rot] [--threads 2] [--steps 8]
+    git worktree add ../drkf-v2-code 0cf1091      # the code drkf v2 was trained with (beside ../shared)
+    PYTHONPATH=../drkf-v2-code python pipelines/time_train_step.py
+
+Only the training API that every version since drkf v2 has is used (``TrainConfig``,
+``Trainer.step``), so the same command times the code of any commit on the same machine: the
+recipe's batch (8 pairs of 224 px crops, point head, localisation term, started from ``drkf``)
+on the stored teacher targets. ``--steerer ''`` is v2's invariant objective, a steerer name
+v3's. ``--loader-workers 1`` makes the batches in a worker process, as the GPU recipe does.
+Prints the median and fastest of ``--steps`` timed iterations after two warm-up ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+
+import drkf_sfm
+from drkf_sfm.train.data import default_train_dirs, load_images
+from drkf_sfm.train.loop import TrainConfig, Trainer
+from drkf_sfm.train.teacher import TargetStore
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--targets", default="runs/v3/teacher")
+    p.add_argument("--steerer", default="", help="a steerer name for v3's objective; '' for v2's")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--steps", type=int, default=8)
+    p.add_argument("--loader-workers", type=int, default=0)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    targets = str(Path(args.targets).resolve())
+    store = TargetStore(targets)
+    images = [g for g in load_images(default_train_dirs(), split="train") if store.has(g, 1.0)]
+    settings = dict(stage="drkf-peer", teacher_targets=targets, desc_head="point", w_loc=1.0,
+                    init="drkf", batch_size=8, crop=224, threads=args.threads, teacher_scales=[1.0],
+                    base_scale=[0.6, 1.0], scale_range=[0.75, 1.4], iterations=1000)
+    if args.steerer:
+        settings["teacher_steerer"] = args.steerer
+    if args.loader_workers:
+        settings["loader_workers"] = args.loader_workers
+    trainer = Trainer(TrainConfig(**settings), images)
+    if args.loader_workers:
+        from drkf_sfm.train.budget import batches
+
+        made = batches(trainer)
+        step = lambda: trainer.step(next(made))  # noqa: E731
+    else:
+        step = trainer.step
+    for _ in range(2):
+        step()
+    times = []
+    for _ in range(args.steps):
+        t = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t)
+    times.sort()
+    print(f"{Path(drkf_sfm.__file__).parent}: {times[len(times) // 2]:.3f} s median, {times[0]:.3f} s fastest "
+          f"of {args.steps} iterations; {args.threads} threads, {len(images)} photos, "
+          f"{'steered (v3)' if args.steerer else 'invariant (v2)'} objective, {args.loader_workers} loader workers")
+
+
+if __name__ == "__main__":
+    main()
