@@ -236,6 +236,35 @@ def test_v3_widened_run_starts_from_the_shipped_network_widened_in_its_own_run(t
     assert v3.continue_from_shipped(runs, iterations=100)[0] == "drkf-v3-from-3000"
 
 
+def test_v3_wide_ships_as_its_own_conf_only_once_it_beats_drkf_v3(tmp_path, monkeypatch):
+    import argparse
+
+    from conftest import load_pipeline
+
+    from drkf_sfm.models import build_model
+
+    v3 = load_pipeline("train_drkf_v3")
+    weights, steerers = tmp_path / "weights", tmp_path / "steerers"
+    weights.mkdir(), steerers.mkdir()
+    monkeypatch.setattr(v3, "WEIGHTS_DIR", weights)
+    monkeypatch.setattr(v3, "STEERERS_DIR", steerers)
+    (steerers / "aliked-n16rot.npz").write_bytes(b"the steerer")
+    (steerers / "aliked-n16rot.json").write_text("{}")
+    card = {"weights": {"drkf-v3": {"step": 3000, "validation": {"kp_mma3_rotated": 0.6}}}}
+    (weights / "MODEL_CARD.json").write_text(json.dumps(card))
+    shipper = v3.Shipper(tmp_path / "run", [], dict(v3.RECIPES["cpu"]), argparse.Namespace(recipe="cpu", device="cpu"),
+                         True, start=3000, init="drkf-v3 step 3000 widened 2x (continued)", name=v3.WIDE)
+    model = build_model("base", desc_head="point")
+    model.meta = {"config": {"stage": "drkf-peer"}}
+    shipper.ship_if_better(model, 3500, {"kp_mma3_rotated": 0.55})  # behind drkf-v3: nothing ships
+    assert not (weights / "drkf-v3-wide.pt").exists()
+    shipper.ship_if_better(model, 3750, {"kp_mma3_rotated": 0.65})
+    after = json.loads((weights / "MODEL_CARD.json").read_text())["weights"]
+    assert after["drkf-v3"] == card["weights"]["drkf-v3"] and after["drkf-v3-wide"]["step"] == 3750
+    assert (weights / "drkf-v3-wide.pt").is_file() and (steerers / "drkf-v3-wide.npz").read_bytes() == b"the steerer"
+    assert v3.ship_bar(v3.WIDE) == 0.65
+
+
 def test_loader_workers_make_the_same_batches_as_the_loop(tmp_path):
     """Batches made ahead by worker processes are the loop's own, step by step, so a run with
     a loader trains on exactly the data of one without."""
