@@ -23,7 +23,7 @@ def _conf(name: str) -> dict[str, Any]:
             "preprocessing": dict(DEFAULT_PREPROCESSING)}
 
 
-NAMES = ("drkf", "drkf-v1", "drkf-v3", "drkf-mofa", "base", "rkf", "mofa", "sift", "orb", "akaze",
+NAMES = ("drkf", "drkf-v1", "drkf-v3", "drkf-v3-wide", "drkf-mofa", "base", "rkf", "mofa", "sift", "orb", "akaze",
          "colmap-sift", "aliked-n16", "aliked-n16rot", "disk", "xfeat")
 
 

@@ -23,6 +23,7 @@ AUTO = "auto"  # reconstruct's default: the matcher measured best with the featu
 # drkf-v3 steered with the ratio test"): their descriptors are steerable, not invariant.
 FOR_FEATURES: Mapping[str, str] = MappingProxyType({
     "drkf-v3": "mutual-nn-steered-subset@ratio=0.85",
+    "drkf-v3-wide": "mutual-nn-steered-subset@ratio=0.85",  # drkf-v3's, widened: its descriptor space
     "aliked-n16rot": "mutual-nn-steered-subset",
 })
 

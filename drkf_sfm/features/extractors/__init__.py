@@ -42,6 +42,8 @@ _BUILTIN = (
     ("drkf-v1", DRKFExtractor, {"weights": "drkf-v1"}, "the first DRKF weights, trained from scratch"),
     ("drkf-v3", DRKFExtractor, {"weights": "drkf-v3"},
      "DRKF v3, the steerable student (reconstruct's default; match it steered)"),
+    ("drkf-v3-wide", DRKFExtractor, {"weights": "drkf-v3-wide"},
+     "DRKF v3 at 2x channels: more precise, 2.8x drkf-v3's time per photo (match it steered)"),
     ("drkf-mofa", DRKFExtractor, {"weights": "base", "mofa": 4},
      "MOFA (4 x 90 deg average) over the shipped 'base' network"),
     ("base", DRKFExtractor, {"weights": "base"}, "plain network, shipped weights 'base'"),
