@@ -201,7 +201,7 @@ def test_fine_detector_option_deploys_exactly():
         torch.testing.assert_close(deployed.dense(x)["scores"], model.dense(x)["scores"], atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("name", ["drkf", "base"])
+@pytest.mark.parametrize("name", ["drkf", "base", "drkf-v3-wide"])
 def test_shipped_weights_load_and_extract_on_a_real_image(name):
     import cv2
 
