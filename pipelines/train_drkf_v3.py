@@ -29,7 +29,7 @@
    ``runs/v3/drkf-v3-x2-from-<step>``; the plain ``--from-shipped`` run is its 1x control. It
    ships as its own conf, ``drkf-v3-wide`` (2.8x the default's cost per photo), whenever it beats
    both the shipped wide weights and drkf-v3; re-running a finished run ships its final weights
-   by the same rule.
+   by the same rule. Once ``drkf-v3-wide`` ships, the same command continues it instead.
 7. ``--objective invariant`` (the comparison, never shipped): the same run but with v2's
    rotation-invariant objective on the same teacher, each view's target being the steerer's group
    average (``train.distill_data``) and InfoNCE unsteered, in ``runs/v3/drkf-v3-invariant``;
@@ -159,7 +159,8 @@ def continue_from_shipped(output: Path, iterations: int, widen_by: int = 1) -> t
     overwrites the package's file during the run), their step, and the card's ``init`` label.
     An unfinished continued run is resumed, even after it has shipped; a finished one is
     continued in turn from what ships now. ``widen_by`` > 1: the copy is the shipped network
-    widened that many times (``models.widen``: the same function, more channels)."""
+    widened that many times (``models.widen``: the same function, more channels), or, once
+    ``drkf-v3-wide`` ships, that wide network itself, so its training goes on across runs."""
     record = output / ("continued.json" if widen_by == 1 else f"continued-x{widen_by}.json")
     if record.is_file():
         last = json.loads(record.read_text())
@@ -169,13 +170,21 @@ def continue_from_shipped(output: Path, iterations: int, widen_by: int = 1) -> t
                 if ckpt.is_file() else 0)
         if step < iterations:
             return last["run"], Path(last["init"]), int(last["start"]), last["label"]
+    output.mkdir(parents=True, exist_ok=True)
+    if widen_by == 2 and shipped_entry(WIDE) and (WEIGHTS_DIR / f"{WIDE}.pt").is_file():
+        # the wide conf ships already: go on training it (it is 2x wide itself)
+        start = int(shipped_entry(WIDE)["step"])
+        run, init = f"{WIDE}-from-{start}", output / f"{WIDE}-step{start}.pt"
+        shutil.copyfile(WEIGHTS_DIR / f"{WIDE}.pt", init)
+        last = {"run": run, "init": str(init), "start": start, "label": f"{WIDE} step {start} (continued)"}
+        record.write_text(json.dumps(last, indent=2) + "\n")
+        return run, init, start, last["label"]
     entry = shipped_entry()
     if not entry or not (WEIGHTS_DIR / f"{NAME}.pt").is_file():
         sys.exit(f"--from-shipped: no {NAME} weights ship in {WEIGHTS_DIR}; train without it first")
     start = int(entry["step"])
     wide = f"-x{widen_by}" if widen_by > 1 else ""
     run, init = f"{NAME}{wide}-from-{start}", output / f"{NAME}{wide}-step{start}.pt"
-    output.mkdir(parents=True, exist_ok=True)
     label = f"{NAME} step {start} (continued)"
     if widen_by > 1:
         model = load_model(str(WEIGHTS_DIR / f"{NAME}.pt"))
