@@ -165,10 +165,11 @@ def continue_from_shipped(output: Path, iterations: int, widen_by: int = 1) -> t
     if record.is_file():
         last = json.loads(record.read_text())
         ckpt = output / last["run"] / "checkpoint.pt"
-        # mapped, not read: only its step is wanted here (the trainer loads it after)
-        step = (torch.load(ckpt, weights_only=False, mmap=True, map_location="cpu")["step"]
-                if ckpt.is_file() else 0)
-        if step < iterations:
+        # mapped, not read: only its step and schedule are wanted here (the trainer loads it after)
+        state = torch.load(ckpt, weights_only=False, mmap=True, map_location="cpu") if ckpt.is_file() else {}
+        # finished is the run's own schedule done, whatever this call asks for next
+        planned = int(state.get("config", {}).get("iterations", iterations))
+        if state.get("step", 0) < planned:
             return last["run"], Path(last["init"]), int(last["start"]), last["label"]
     output.mkdir(parents=True, exist_ok=True)
     if widen_by == 2 and shipped_entry(WIDE) and (WEIGHTS_DIR / f"{WIDE}.pt").is_file():

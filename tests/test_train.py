@@ -236,11 +236,12 @@ def test_v3_widened_run_starts_from_the_shipped_network_widened_in_its_own_run(t
     assert v3.continue_from_shipped(runs, iterations=100)[0] == "drkf-v3-from-3000"
     # once the wide run has finished and drkf-v3-wide ships, the same call goes on training it
     (runs / run).mkdir()
-    torch.save({"step": 100}, runs / run / "checkpoint.pt")
+    torch.save({"step": 100, "config": {"iterations": 100}}, runs / run / "checkpoint.pt")
     save_model(wide, weights / "drkf-v3-wide.pt", {"step": 3100})
     card["weights"]["drkf-v3-wide"] = {"step": 3100, "validation": {"kp_mma3_rotated": 0.6}}
     (weights / "MODEL_CARD.json").write_text(json.dumps(card))
-    run2, init2, start2, _ = v3.continue_from_shipped(runs, iterations=100, widen_by=2)
+    # a longer schedule asked of the finished run starts the next run; it does not redo that one
+    run2, init2, start2, _ = v3.continue_from_shipped(runs, iterations=2000, widen_by=2)
     assert (run2, start2) == ("drkf-v3-wide-from-3100", 3100)
     assert init2.read_bytes() == (weights / "drkf-v3-wide.pt").read_bytes()
 
