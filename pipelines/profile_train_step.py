@@ -16,10 +16,8 @@ import time
 
 import torch
 
-from drkf_sfm.models import WEIGHTS_DIR
-from drkf_sfm.train.data import batch, default_train_dirs, load_images
-from drkf_sfm.train.loop import TrainConfig, Trainer
-from drkf_sfm.train.teacher import TargetStore
+from drkf_sfm.train.data import batch
+from time_train_step import recipe_trainer  # the same recipe batch, built the same way
 
 
 def main() -> None:
@@ -29,14 +27,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--steps", type=int, default=5)
     args = p.parse_args()
-    torch.set_num_threads(args.threads)
-    store = TargetStore(args.targets)
-    images = [g for g in load_images(default_train_dirs(), split="train") if store.has(g, 1.0)]
-    cfg = TrainConfig(stage="drkf-peer", teacher_targets=args.targets, teacher_steerer=args.steerer,
-                      desc_head="point", w_loc=1.0, init=str(WEIGHTS_DIR / "drkf.pt"), batch_size=8,
-                      crop=224, threads=args.threads, teacher_scales=[1.0], base_scale=[0.6, 1.0],
-                      scale_range=[0.75, 1.4], iterations=100)
-    tr = Trainer(cfg, images)
+    tr = recipe_trainer(args.targets, args.threads, args.steerer)
+    cfg = tr.cfg
     for _ in range(2):
         tr.step()
     parts = {"data": 0.0, "forward and losses": 0.0, "backward": 0.0, "optimizer": 0.0}
@@ -55,7 +47,7 @@ def main() -> None:
         for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
             parts[k] += dt / args.steps
     total = sum(parts.values())
-    print(f"{len(images)} photos, {args.threads} threads, batch {cfg.batch_size} x {cfg.crop} px: "
+    print(f"{len(tr.data.images)} photos, {args.threads} threads, batch {cfg.batch_size} x {cfg.crop} px: "
           f"{total:.2f} s per iteration")
     for k, v in parts.items():
         print(f"  {k:20s} {v:.3f} s  {v / total:5.1%}")

@@ -26,6 +26,22 @@ from drkf_sfm.train.loop import TrainConfig, Trainer
 from drkf_sfm.train.teacher import TargetStore
 
 
+def recipe_trainer(targets: str, threads: int, steerer: str = "", loader_workers: int = 0) -> Trainer:
+    """A trainer of the CPU recipe's batch on the training photos whose targets exist at scale 1.0."""
+    torch.set_num_threads(threads)
+    targets = str(Path(targets).resolve())
+    store = TargetStore(targets)
+    images = [g for g in load_images(default_train_dirs(), split="train") if store.has(g, 1.0)]
+    settings = dict(stage="drkf-peer", teacher_targets=targets, desc_head="point", w_loc=1.0,
+                    init="drkf", batch_size=8, crop=224, threads=threads, teacher_scales=[1.0],
+                    base_scale=[0.6, 1.0], scale_range=[0.75, 1.4], iterations=1000)
+    if steerer:  # older code has no steered objective: set only what is asked
+        settings["teacher_steerer"] = steerer
+    if loader_workers:
+        settings["loader_workers"] = loader_workers
+    return Trainer(TrainConfig(**settings), images)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--targets", default="runs/v3/teacher")
@@ -34,18 +50,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=8)
     p.add_argument("--loader-workers", type=int, default=0)
     args = p.parse_args()
-    torch.set_num_threads(args.threads)
-    targets = str(Path(args.targets).resolve())
-    store = TargetStore(targets)
-    images = [g for g in load_images(default_train_dirs(), split="train") if store.has(g, 1.0)]
-    settings = dict(stage="drkf-peer", teacher_targets=targets, desc_head="point", w_loc=1.0,
-                    init="drkf", batch_size=8, crop=224, threads=args.threads, teacher_scales=[1.0],
-                    base_scale=[0.6, 1.0], scale_range=[0.75, 1.4], iterations=1000)
-    if args.steerer:
-        settings["teacher_steerer"] = args.steerer
-    if args.loader_workers:
-        settings["loader_workers"] = args.loader_workers
-    trainer = Trainer(TrainConfig(**settings), images)
+    trainer = recipe_trainer(args.targets, args.threads, args.steerer, args.loader_workers)
     if args.loader_workers:
         from drkf_sfm.train.budget import batches
 
@@ -62,7 +67,7 @@ def main() -> None:
         times.append(time.perf_counter() - t)
     times.sort()
     print(f"{Path(drkf_sfm.__file__).parent}: {times[len(times) // 2]:.3f} s median, {times[0]:.3f} s fastest "
-          f"of {args.steps} iterations; {args.threads} threads, {len(images)} photos, "
+          f"of {args.steps} iterations; {args.threads} threads, {len(trainer.data.images)} photos, "
           f"{'steered (v3)' if args.steerer else 'invariant (v2)'} objective, {args.loader_workers} loader workers")
 
 

@@ -176,26 +176,25 @@ def continue_from_shipped(output: Path, iterations: int, widen_by: int = 1) -> t
         # the wide conf ships already: go on training it (it is 2x wide itself)
         start = int(shipped_entry(WIDE)["step"])
         run, init = f"{WIDE}-from-{start}", output / f"{WIDE}-step{start}.pt"
+        label = f"{WIDE} step {start} (continued)"
         shutil.copyfile(WEIGHTS_DIR / f"{WIDE}.pt", init)
-        last = {"run": run, "init": str(init), "start": start, "label": f"{WIDE} step {start} (continued)"}
-        record.write_text(json.dumps(last, indent=2) + "\n")
-        return run, init, start, last["label"]
-    entry = shipped_entry()
-    if not entry or not (WEIGHTS_DIR / f"{NAME}.pt").is_file():
-        sys.exit(f"--from-shipped: no {NAME} weights ship in {WEIGHTS_DIR}; train without it first")
-    start = int(entry["step"])
-    wide = f"-x{widen_by}" if widen_by > 1 else ""
-    run, init = f"{NAME}{wide}-from-{start}", output / f"{NAME}{wide}-step{start}.pt"
-    label = f"{NAME} step {start} (continued)"
-    if widen_by > 1:
-        model = load_model(str(WEIGHTS_DIR / f"{NAME}.pt"))
-        save_model(widen(model, widen_by), init, model.meta)
-        label = f"{NAME} step {start} widened {widen_by}x (continued)"
     else:
-        shutil.copyfile(WEIGHTS_DIR / f"{NAME}.pt", init)
+        entry = shipped_entry()
+        if not entry or not (WEIGHTS_DIR / f"{NAME}.pt").is_file():
+            sys.exit(f"--from-shipped: no {NAME} weights ship in {WEIGHTS_DIR}; train without it first")
+        start = int(entry["step"])
+        wide = f"-x{widen_by}" if widen_by > 1 else ""
+        run, init = f"{NAME}{wide}-from-{start}", output / f"{NAME}{wide}-step{start}.pt"
+        label = f"{NAME} step {start} (continued)"
+        if widen_by > 1:
+            wider = widen(load_model(str(WEIGHTS_DIR / f"{NAME}.pt")), widen_by)
+            save_model(wider, init, wider.meta)
+            label = f"{NAME} step {start} widened {widen_by}x (continued)"
+        else:
+            shutil.copyfile(WEIGHTS_DIR / f"{NAME}.pt", init)
     last = {"run": run, "init": str(init), "start": start, "label": label}
     record.write_text(json.dumps(last, indent=2) + "\n")
-    return run, init, start, last["label"]
+    return run, init, start, label
 
 
 def plot_curve(csv_path: Path, png_path: Path) -> None:

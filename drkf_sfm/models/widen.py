@@ -11,11 +11,11 @@ be exact, but the copies would get the same update under Adam and stay copies.
 
 from __future__ import annotations
 
-import copy
+from dataclasses import replace
 
 import torch
 
-from .network import DRKFNet, NetConfig
+from .network import DRKFNet
 
 
 def widen(model: DRKFNet, factor: int = 2, seed: int = 0) -> DRKFNet:
@@ -24,10 +24,10 @@ def widen(model: DRKFNet, factor: int = 2, seed: int = 0) -> DRKFNet:
         raise ValueError("widen a deployed network (model.deploy()), not an RKF one")
     if factor < 1:
         raise ValueError(f"factor must be >= 1, got {factor}")
-    cfg = copy.deepcopy(model.cfg)
-    cfg.stages = [(c * factor, n) for c, n in model.cfg.stages]
     torch.manual_seed(seed)
-    wide = DRKFNet(NetConfig(**cfg.to_dict())).to(next(model.parameters()).device)
+    wide = DRKFNet(replace(model.cfg, stages=[(c * factor, n) for c, n in model.cfg.stages]))
+    wide = wide.to(next(model.parameters()).device)
+    # state_dict() tensors share the parameters' storage: writing them sets the wide network
     narrow, target = model.state_dict(), wide.state_dict()
     with torch.no_grad():
         for name, w in target.items():
@@ -42,7 +42,6 @@ def widen(model: DRKFNet, factor: int = 2, seed: int = 0) -> DRKFNet:
                 co, ci = old.shape[:2]
                 w[:co, ci:].zero_()
                 w[:co, :ci].copy_(old)
-    wide.load_state_dict(target)
     wide.meta = dict(getattr(model, "meta", {}), widened_from=[list(s) for s in model.cfg.stages])
     return wide.eval()
 
