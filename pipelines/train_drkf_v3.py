@@ -50,7 +50,7 @@ from pathlib import Path
 import torch
 
 from drkf_sfm.models import WEIGHTS_DIR, load_model, save_model
-from drkf_sfm.models.widen import widen
+from drkf_sfm.models.widen import widen, widen_point_head
 from drkf_sfm.steerers import STEERERS_DIR, resolve
 from drkf_sfm.train.data import default_train_dirs
 from drkf_sfm.train.recipe import hardware, prepare, run_stage, update_card
@@ -154,14 +154,18 @@ def shipped_entry(name: str = NAME) -> dict:
         return {}
 
 
-def continue_from_shipped(output: Path, iterations: int, widen_by: int = 1) -> tuple[str, Path, int, str]:
+def continue_from_shipped(output: Path, iterations: int, widen_by: int = 1,
+                          point_hidden: int = 0) -> tuple[str, Path, int, str]:
     """The continued run: its folder name, a frozen copy of the weights it starts from (shipping
     overwrites the package's file during the run), their step, and the card's ``init`` label.
     An unfinished continued run is resumed, even after it has shipped; a finished one is
     continued in turn from what ships now. ``widen_by`` > 1: the copy is the shipped network
     widened that many times (``models.widen``: the same function, more channels), or, once
-    ``drkf-v3-wide`` ships, that wide network itself, so its training goes on across runs."""
-    record = output / ("continued.json" if widen_by == 1 else f"continued-x{widen_by}.json")
+    ``drkf-v3-wide`` ships, that wide network itself, so its training goes on across runs.
+    ``point_hidden``: the shipped network with that many hidden units in its point head
+    (``models.widen_point_head``; a no-op once drkf-v3 ships with them)."""
+    tag = f"x{widen_by}" if widen_by > 1 else f"h{point_hidden}" if point_hidden else ""
+    record = output / (f"continued-{tag}.json" if tag else "continued.json")
     if record.is_file():
         last = json.loads(record.read_text())
         ckpt = output / last["run"] / "checkpoint.pt"
@@ -183,13 +187,17 @@ def continue_from_shipped(output: Path, iterations: int, widen_by: int = 1) -> t
         if not entry or not (WEIGHTS_DIR / f"{NAME}.pt").is_file():
             sys.exit(f"--from-shipped: no {NAME} weights ship in {WEIGHTS_DIR}; train without it first")
         start = int(entry["step"])
-        wide = f"-x{widen_by}" if widen_by > 1 else ""
+        wide = f"-{tag}" if tag else ""
         run, init = f"{NAME}{wide}-from-{start}", output / f"{NAME}{wide}-step{start}.pt"
         label = f"{NAME} step {start} (continued)"
         if widen_by > 1:
             wider = widen(load_model(str(WEIGHTS_DIR / f"{NAME}.pt")), widen_by)
             save_model(wider, init, wider.meta)
             label = f"{NAME} step {start} widened {widen_by}x (continued)"
+        elif point_hidden:
+            wider = widen_point_head(load_model(str(WEIGHTS_DIR / f"{NAME}.pt")), point_hidden)
+            save_model(wider, init, wider.meta)
+            label = f"{NAME} step {start}, point head {point_hidden} wide (continued)"
         else:
             shutil.copyfile(WEIGHTS_DIR / f"{NAME}.pt", init)
     last = {"run": run, "init": str(init), "start": start, "label": label}
@@ -253,6 +261,9 @@ def main() -> None:
     p.add_argument("--widen", type=int, default=1, metavar="F",
                    help="with --from-shipped: continue the shipped network widened F times (ships "
                         "as drkf-v3-wide when it beats drkf-v3)")
+    p.add_argument("--point-hidden", type=int, default=0, metavar="H",
+                   help="with --from-shipped: continue the shipped network with H hidden units in its "
+                        "point head (a per-keypoint cost: ships as drkf-v3 when it beats it)")
     p.add_argument("--lr", type=float, help="peak learning rate (default 1e-3; 5e-4 with --from-shipped)")
     args = p.parse_args()
     t0 = time.time()
@@ -265,8 +276,10 @@ def main() -> None:
         sys.exit(f"--recipe {args.recipe} --device {args.device}: no CUDA GPU here; "
                  "the cpu recipe is the one for this machine (or --device cpu)")
     invariant = args.objective == "invariant"
-    if args.widen > 1 and not args.from_shipped:
-        sys.exit("--widen continues the shipped weights: add --from-shipped")
+    if (args.widen > 1 or args.point_hidden) and not args.from_shipped:
+        sys.exit("--widen and --point-hidden continue the shipped weights: add --from-shipped")
+    if args.widen > 1 and args.point_hidden:
+        sys.exit("--widen and --point-hidden are separate experiments: give one")
     if args.from_shipped and invariant:
         sys.exit("--objective invariant starts from drkf (v2), as the steerable run did: drop --from-shipped")
     train_images, val_images, _, store = prepare(args.output, recipe["threads"],
@@ -284,15 +297,19 @@ def main() -> None:
         common["time_limit_s"] = left
     init, start, label, run = WEIGHTS_DIR / "drkf.pt", 0, "drkf (v2)", NAME
     if args.from_shipped:
-        run, init, start, label = continue_from_shipped(args.output, recipe["iterations"], args.widen)
+        run, init, start, label = continue_from_shipped(args.output, recipe["iterations"], args.widen,
+                                                        args.point_hidden)
     if invariant:
         run, args.ship = f"{NAME}-invariant", False
     lr = args.lr or (5e-4 if args.from_shipped else 1e-3)
     student = {"teacher_targets": str(store.root), "teacher_steerer": STEERER, "desc_head": "point",
                "w_loc": 1.0, "fusion": "learned", "lr": lr, "init": str(init),
                "teacher_invariant": invariant}
+    arch = load_model(str(init)).cfg  # the architecture of the weights it continues
     if args.widen > 1:
-        student["stages"] = [list(st) for st in load_model(str(init)).cfg.stages]
+        student["stages"] = [list(st) for st in arch.stages]
+    if arch.point_hidden != 256:  # set only what differs, so older runs still resume
+        student["point_hidden"] = arch.point_hidden
     name = WIDE if args.widen > 1 else NAME
     shipper = Shipper(args.output / run, val_images, recipe, args, args.ship, start=start, init=label,
                       steered=not invariant, name=name)

@@ -1,6 +1,8 @@
 """RKF re-parameterization, rotation equivariance, MOFA and keypoint extraction."""
 
 import math
+import tempfile
+from pathlib import Path
 
 import pytest
 import torch
@@ -279,3 +281,28 @@ def test_widened_network_computes_the_same_and_can_use_its_new_channels(train_mo
     assert wide.fine[0].conv.weight.grad[:, c_first:].abs().sum() > 0
     with pytest.raises(ValueError, match="deployed"):
         widen(build_model("rkf"), 2)
+
+
+def test_widened_point_head_describes_the_same_and_learns_through_its_new_units():
+    """widen_point_head(): more hidden units in the point head, the same descriptors; the new
+    units' outgoing weights get a gradient at once, and the wider head saves and loads."""
+    from drkf_sfm.models import load_model, save_model
+    from drkf_sfm.models.widen import widen_point_head
+
+    narrow = randomize_bn(build_model("base", desc_head="point")).eval()
+    wide = widen_point_head(narrow, 512)
+    assert wide.cfg.point_hidden == 512 and wide.point_head.mlp[0].weight.shape[0] == 512
+    x, xy = torch.rand(2, 1, 61, 90), torch.rand(2, 40, 2) * torch.tensor([89.0, 60.0])
+    a, b = narrow.dense(x), wide.dense(x)
+    torch.testing.assert_close(b["logits"], a["logits"], atol=0, rtol=0)
+    torch.testing.assert_close(b["describe"](xy), a["describe"](xy), atol=1e-6, rtol=0)
+    b["describe"](xy)[:, :3].sum().backward()
+    assert wide.point_head.mlp[2].weight.grad[:, 256:].abs().sum() > 0
+    with tempfile.TemporaryDirectory() as d:
+        back = load_model(str(save_model(wide, Path(d) / "w.pt", wide.meta)))
+    assert back.cfg.point_hidden == 512
+    torch.testing.assert_close(back.dense(x)["describe"](xy), b["describe"](xy), atol=0, rtol=0)
+    with pytest.raises(ValueError, match=">="):
+        widen_point_head(wide, 256)
+    with pytest.raises(ValueError, match="point"):
+        widen_point_head(build_model("base"), 512)

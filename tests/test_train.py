@@ -246,6 +246,38 @@ def test_v3_widened_run_starts_from_the_shipped_network_widened_in_its_own_run(t
     assert init2.read_bytes() == (weights / "drkf-v3-wide.pt").read_bytes()
 
 
+def test_v3_continued_with_a_wider_point_head_keeps_its_own_record(tmp_path, monkeypatch):
+    """--from-shipped --point-hidden 512: the shipped network with a wider point head (the same
+    function), in its own run and record beside the plain continued run."""
+    from conftest import load_pipeline
+
+    from drkf_sfm.models import build_model, load_model, save_model
+
+    v3 = load_pipeline("train_drkf_v3")
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    monkeypatch.setattr(v3, "WEIGHTS_DIR", weights)
+    shipped = build_model("base", desc_head="point")
+    save_model(shipped, weights / "drkf-v3.pt", {"step": 3000})
+    card = {"weights": {"drkf-v3": {"step": 3000, "validation": {"kp_mma3_rotated": 0.5}}}}
+    (weights / "MODEL_CARD.json").write_text(json.dumps(card))
+    runs = tmp_path / "runs"
+    run, init, start, label = v3.continue_from_shipped(runs, iterations=100, point_hidden=512)
+    assert (run, start) == ("drkf-v3-h512-from-3000", 3000) and "point head 512" in label
+    assert (runs / "continued-h512.json").is_file() and not (runs / "continued.json").exists()
+    wide = load_model(str(init))
+    assert wide.cfg.point_hidden == 512 and wide.cfg.stages == shipped.cfg.stages
+    x, xy = torch.rand(1, 1, 64, 64), torch.rand(1, 20, 2) * 63
+    with torch.no_grad():
+        torch.testing.assert_close(wide.dense(x)["describe"](xy), shipped.eval().dense(x)["describe"](xy),
+                                   atol=1e-6, rtol=0)
+    assert v3.continue_from_shipped(runs, iterations=100)[0] == "drkf-v3-from-3000"
+    # unfinished: the same call resumes it
+    (runs / run).mkdir()
+    torch.save({"step": 40, "config": {"iterations": 100}}, runs / run / "checkpoint.pt")
+    assert v3.continue_from_shipped(runs, iterations=100, point_hidden=512)[0] == run
+
+
 def test_v3_wide_ships_as_its_own_conf_only_once_it_beats_drkf_v3(tmp_path, monkeypatch):
     import argparse
 

@@ -50,6 +50,8 @@ class NetConfig:
     # few pixels apart get different descriptors, as the sparse heads of ALIKED or DISK give;
     # it costs per keypoint, not per pixel.
     desc_head: str = "dense"
+    # hidden width of the point head's MLP: capacity that costs per keypoint, not per pixel
+    point_hidden: int = 256
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -107,7 +109,7 @@ class DRKFNet(nn.Module):
         if cfg.desc_head == "dense":
             self.descriptor = nn.Conv2d(cin, cfg.desc_dim, 1)
         else:
-            self.point_head = PointHead([c for c, _ in cfg.stages], cfg.desc_dim)
+            self.point_head = PointHead([c for c, _ in cfg.stages], cfg.desc_dim, cfg.point_hidden)
         self.detector = nn.Conv2d(cin, CELL * CELL, 1)
         if cfg.fine_detector:
             c1 = cfg.stages[0][0]

@@ -7,6 +7,9 @@ into a head) is zero. So the new channels compute but feed nothing yet; the head
 them get a gradient at the first step, and training grows into them from the narrow network's
 function instead of from scratch. Duplicating channels (Net2Net's wider operator) would also
 be exact, but the copies would get the same update under Adam and stay copies.
+
+``widen_point_head(model, 512)`` does the same to the point descriptor head's hidden layer
+alone: capacity that costs per keypoint at inference, not per pixel.
 """
 
 from __future__ import annotations
@@ -56,3 +59,31 @@ def _widen_point_input(w: torch.Tensor, old: torch.Tensor, model: DRKFNet, wide:
         k = getattr(head, f"offsets{i}").shape[0]
         w[:, dst: dst + c_old * k].copy_(old[:, src: src + c_old * k])
         src, dst = src + c_old * k, dst + c_new * k
+
+
+def widen_point_head(model: DRKFNet, hidden: int, seed: int = 0) -> DRKFNet:
+    """A copy of the deployed ``model`` whose point head has ``hidden`` hidden units, with the
+    same outputs: the new units read the features from a random init and feed the descriptor
+    through zero weights."""
+    if model.cfg.variant != "base" or model.cfg.desc_head != "point":
+        raise ValueError("widen_point_head takes a deployed network with the point descriptor head")
+    old = model.cfg.point_hidden
+    if hidden < old:
+        raise ValueError(f"hidden must be >= the head's {old}, got {hidden}")
+    torch.manual_seed(seed)
+    wide = DRKFNet(replace(model.cfg, point_hidden=hidden)).to(next(model.parameters()).device)
+    narrow, target = model.state_dict(), wide.state_dict()
+    with torch.no_grad():
+        for name, w in target.items():
+            src = narrow[name]
+            if w.shape == src.shape:
+                w.copy_(src)
+            elif name in ("point_head.mlp.0.weight", "point_head.mlp.0.bias"):
+                w[:old].copy_(src)  # the new rows keep their random init
+            elif name == "point_head.mlp.2.weight":  # (dim, hidden, 1): new units feed nothing yet
+                w[:, old:].zero_()
+                w[:, :old].copy_(src)
+            else:
+                raise ValueError(f"{name}: unexpected shape {tuple(w.shape)} against {tuple(src.shape)}")
+    wide.meta = dict(getattr(model, "meta", {}), point_hidden_from=old)
+    return wide.eval()

@@ -78,6 +78,7 @@ class TrainConfig:
     scale_range: list = field(default_factory=lambda: [0.6, 1.5])
     desc_head: str = "dense"  # or "point" (NetConfig)
     stages: list = field(default_factory=list)  # network widths; empty: NetConfig's default
+    point_hidden: int = 256  # hidden width of the point descriptor head (NetConfig)
     init: str = ""  # optional weights to start from
     checkpoint_every: int = 250
     max_side: int = 1200
@@ -108,6 +109,8 @@ class Trainer:
         extra["desc_head"] = cfg.desc_head
         if cfg.stages:
             extra["stages"] = [tuple(st) for st in cfg.stages]
+        if cfg.point_hidden != 256:  # older configs have no such field: set only what differs
+            extra["point_hidden"] = cfg.point_hidden
         self.model = build_model(variant, n_rot=cfg.n_rot, **extra).to(self.device).train()
         if cfg.init:
             self._init_from(cfg.init)
