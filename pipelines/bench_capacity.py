@@ -1,5 +1,5 @@
 """The student's cost at other capacities: drkf-v3's architecture at its width, at 2x channels,
-and without the full-resolution detector branch, on one 1600x1200 photo (untrained weights:
+with a point head of 512 hidden units, and without the full-resolution detector branch, on one 1600x1200 photo (untrained weights:
 only the cost is measured; what a width gains needs a training run).
 
     python pipelines/bench_capacity.py [--threads 2] [--repeats 5]
@@ -27,6 +27,7 @@ PHOTO = Path("../shared/datasets/seneca/images")  # a training survey: only time
 def variants(config: dict) -> dict[str, dict]:
     wide = [(2 * c, n) for c, n in config["stages"]]
     return {"shipped width": config, "2x channels": {**config, "stages": wide},
+            "point head 512 hidden": {**config, "point_hidden": 512},
             "no full-resolution detector branch": {**config, "fine_detector": False}}
 
 

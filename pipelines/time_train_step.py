@@ -9,7 +9,9 @@ Only the training API that every version since drkf v2 has is used (``TrainConfi
 recipe's batch (8 pairs of 224 px crops, point head, localisation term, started from ``drkf``)
 on the stored teacher targets. ``--steerer ''`` is v2's invariant objective, a steerer name
 v3's. ``--loader-workers 1`` makes the batches in a worker process, as the GPU recipe does.
-Prints the median and fastest of ``--steps`` timed iterations after two warm-up ones.
+``--crop`` and ``--teacher-points`` time the recipe's cheaper settings (the points whose
+descriptors are distilled are most of the point head's cost). Prints the median and fastest of
+``--steps`` timed iterations after two warm-up ones.
 """
 
 from __future__ import annotations
@@ -26,8 +28,10 @@ from drkf_sfm.train.loop import TrainConfig, Trainer
 from drkf_sfm.train.teacher import TargetStore
 
 
-def recipe_trainer(targets: str, threads: int, steerer: str = "", loader_workers: int = 0) -> Trainer:
-    """A trainer of the CPU recipe's batch on the training photos whose targets exist at scale 1.0."""
+def recipe_trainer(targets: str, threads: int, steerer: str = "", loader_workers: int = 0,
+                   **changes) -> Trainer:
+    """A trainer of the CPU recipe's batch on the training photos whose targets exist at scale
+    1.0; ``changes``: recipe settings to time otherwise (``crop``, ``teacher_points``...)."""
     torch.set_num_threads(threads)
     targets = str(Path(targets).resolve())
     store = TargetStore(targets)
@@ -39,6 +43,7 @@ def recipe_trainer(targets: str, threads: int, steerer: str = "", loader_workers
         settings["teacher_steerer"] = steerer
     if loader_workers:
         settings["loader_workers"] = loader_workers
+    settings.update(changes)
     return Trainer(TrainConfig(**settings), images)
 
 
@@ -49,8 +54,12 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--steps", type=int, default=8)
     p.add_argument("--loader-workers", type=int, default=0)
+    p.add_argument("--crop", type=int, help="crop side (default: the recipe's 224)")
+    p.add_argument("--teacher-points", type=int,
+                   help="teacher keypoints a view whose descriptors are distilled (default: all)")
     args = p.parse_args()
-    trainer = recipe_trainer(args.targets, args.threads, args.steerer, args.loader_workers)
+    changes = {k: v for k, v in (("crop", args.crop), ("teacher_points", args.teacher_points)) if v}
+    trainer = recipe_trainer(args.targets, args.threads, args.steerer, args.loader_workers, **changes)
     if args.loader_workers:
         from drkf_sfm.train.budget import batches
 
@@ -68,7 +77,8 @@ def main() -> None:
     times.sort()
     print(f"{Path(drkf_sfm.__file__).parent}: {times[len(times) // 2]:.3f} s median, {times[0]:.3f} s fastest "
           f"of {args.steps} iterations; {args.threads} threads, {len(trainer.data.images)} photos, "
-          f"{'steered (v3)' if args.steerer else 'invariant (v2)'} objective, {args.loader_workers} loader workers")
+          f"{'steered (v3)' if args.steerer else 'invariant (v2)'} objective, {args.loader_workers} loader workers"
+          + "".join(f", {k} {v}" for k, v in changes.items()))
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """DRKF v3: the RKF student distilled from the steered peer (ALIKED-n16rot upright + its steerer).
 
-    python pipelines/train_drkf_v3.py [--recipe cpu|gpu] [--iterations N] [--no-ship]
+    python pipelines/train_drkf_v3.py [--recipe cpu|cpu-fast|gpu] [--iterations N] [--no-ship]
     python pipelines/train_drkf_v3.py --recipe gpu            # one CUDA GPU, 10 minutes in all
 
 1. Teacher targets (``train.teacher``, ``turns=1``): ALIKED-n16rot's own upright score map,
@@ -34,6 +34,12 @@
    rotation-invariant objective on the same teacher, each view's target being the steerer's group
    average (``train.distill_data``) and InfoNCE unsteered, in ``runs/v3/drkf-v3-invariant``;
    validated with plain mutual NN, as an invariant descriptor is matched.
+8. ``--recipe cpu-fast`` (the throughput comparison): the cpu recipe on 160 px crops with the
+   descriptors of only the 128 strongest teacher keypoints of a view distilled (the detector
+   still learns all of them), about half the cost of an iteration, in ``runs/v3/drkf-v3-cpu-fast``.
+9. ``--from-shipped --point-hidden 512``: the shipped network with a point head of 512 hidden
+   units (``models.widen_point_head``: the same function; a per-keypoint cost), in
+   ``runs/v3/drkf-v3-h512-from-<step>``; it ships as drkf-v3 when it beats it.
 """
 
 from __future__ import annotations
@@ -63,6 +69,8 @@ STEERER = TEACHER_PEER  # the shipped steerer of the peer
 RECIPES = {
     "cpu": dict(iterations=3000, batch_size=8, crop=224, threads=2, teacher_scales=[1.0, 0.6],
                 base_scale=[0.6, 1.0], scale_range=[0.75, 1.4]),
+    "cpu-fast": dict(iterations=3000, batch_size=8, crop=160, threads=2, teacher_scales=[1.0, 0.6],
+                     base_scale=[0.6, 1.0], scale_range=[0.75, 1.4], teacher_points=128),
     "gpu": dict(iterations=40000, batch_size=32, crop=256, threads=8, teacher_scales=[1.0, 0.6],
                 base_scale=[0.4, 1.0], scale_range=[0.6, 1.5], amp=True, loader_workers=10,
                 checkpoint_every=1000, minutes=10.0),
@@ -278,6 +286,9 @@ def main() -> None:
     invariant = args.objective == "invariant"
     if (args.widen > 1 or args.point_hidden) and not args.from_shipped:
         sys.exit("--widen and --point-hidden continue the shipped weights: add --from-shipped")
+    if args.from_shipped and args.recipe == "cpu-fast":
+        sys.exit("--recipe cpu-fast is compared from drkf (v2), as the cpu recipe's first run was: "
+                 "drop --from-shipped")
     if args.widen > 1 and args.point_hidden:
         sys.exit("--widen and --point-hidden are separate experiments: give one")
     if args.from_shipped and invariant:
@@ -288,14 +299,17 @@ def main() -> None:
     common = {k: recipe[k] for k in ("batch_size", "crop", "threads", "teacher_scales",
                                      "base_scale", "scale_range", "iterations")}
     common["device"] = args.device
-    common.update({k: recipe[k] for k in ("amp", "loader_workers", "checkpoint_every") if k in recipe})
+    common.update({k: recipe[k] for k in ("amp", "loader_workers", "checkpoint_every", "teacher_points")
+                   if k in recipe})
     if recipe["minutes"]:
         left = recipe["minutes"] * 60 - (time.time() - t0) - FINAL_RESERVE_S
         if left <= 0:
             sys.exit(f"--minutes {recipe['minutes']:g}: the teacher targets took it all; run again "
                      "(they are kept) or give more minutes")
         common["time_limit_s"] = left
-    init, start, label, run = WEIGHTS_DIR / "drkf.pt", 0, "drkf (v2)", NAME
+    # the original recipes' run keeps the name it always had; another recipe trains beside it
+    run = NAME if args.recipe in ("cpu", "gpu") else f"{NAME}-{args.recipe}"
+    init, start, label = WEIGHTS_DIR / "drkf.pt", 0, "drkf (v2)"
     if args.from_shipped:
         run, init, start, label = continue_from_shipped(args.output, recipe["iterations"], args.widen,
                                                         args.point_hidden)

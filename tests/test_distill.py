@@ -313,3 +313,33 @@ def test_on_checkpoint_gets_the_deployed_model_and_resume_continues(store, tmp_p
     x = torch.rand(1, 1, 64, 64)
     with torch.no_grad():
         torch.testing.assert_close(shipped.dense(x)["scores"], last.dense(x)["scores"])
+
+def test_teacher_points_distil_the_strongest_descriptors_and_keep_the_detector_target(store, tmp_path):
+    """teacher_points=P: only the P strongest teacher keypoints of a view (a prefix of its slots)
+    enter the descriptor distillation; every other term is the same batch's, and P at least the
+    slots gives exactly the full loss."""
+    images, store = store
+    kw = dict(stage="drkf-peer", output=str(tmp_path / "run"), iterations=2, batch_size=2, crop=64,
+              threads=1, teacher_targets=str(store.root), desc_head="point", w_loc=1.0)
+    full = Trainer(TrainConfig(**kw), images=images)
+    items = list(batch(full.data, 0, 2))
+    slots = items[5].shape[1]
+    assert items[7].sum(1).min() > 2  # a batch whose views hold more than two teacher keypoints
+    terms = {}
+    for p in (0, slots, 2):
+        tr = Trainer(TrainConfig(**kw, teacher_points=p), images=images)
+        tr.model.load_state_dict(full.model.state_dict())
+        tr.model.eval()
+        with torch.no_grad():
+            terms[p] = {k: v.item() for k, v in tr._peer_losses(*items).items()}
+    assert terms[slots] == terms[0]
+    assert terms[2]["dis_desc"] != pytest.approx(terms[0]["dis_desc"], rel=1e-4)
+    for k in ("desc", "rep", "det", "loc", "dis_score"):
+        assert terms[2][k] == terms[0][k]
+    # the two strongest alone, by hand
+    from drkf_sfm.train.losses import teacher_descriptor_loss
+    with torch.no_grad():
+        out0, out1 = tr.model.dense(items[0]), tr.model.dense(items[1], grid=False)
+        by_hand = 0.5 * (teacher_descriptor_loss(out0, items[5][:, :2], items[6][:, :2], items[7][:, :2])
+                         + teacher_descriptor_loss(out1, items[9][:, :2], items[10][:, :2], items[11][:, :2]))
+    assert terms[2]["dis_desc"] == pytest.approx(tr.cfg.lambda2 * by_hand.item(), rel=1e-5)

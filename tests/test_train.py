@@ -361,3 +361,20 @@ def test_fit_iterations_never_exceeds_the_recipe():
 def loop_safety() -> float:
     from drkf_sfm.train.budget import TIME_SAFETY
     return TIME_SAFETY
+
+
+def test_v3_recipes_are_valid_training_settings():
+    """Every recipe of train_drkf_v3.py names only TrainConfig settings (besides its time budget),
+    and cpu-fast differs from cpu only in its crop and the teacher points it distils."""
+    from dataclasses import fields
+
+    from conftest import load_pipeline
+
+    from drkf_sfm.train.loop import TrainConfig
+
+    v3 = load_pipeline("train_drkf_v3")
+    known = {f.name for f in fields(TrainConfig)} | {"minutes"}
+    for name, recipe in v3.RECIPES.items():
+        assert set(recipe) <= known, name
+    cpu, fast = v3.RECIPES["cpu"], v3.RECIPES["cpu-fast"]
+    assert {k for k in cpu.keys() | fast.keys() if cpu.get(k) != fast.get(k)} == {"crop", "teacher_points"}

@@ -79,6 +79,9 @@ class TrainConfig:
     desc_head: str = "dense"  # or "point" (NetConfig)
     stages: list = field(default_factory=list)  # network widths; empty: NetConfig's default
     point_hidden: int = 256  # hidden width of the point descriptor head (NetConfig)
+    # teacher keypoints per view whose descriptors are distilled (the strongest; 0: all, up to
+    # distill_data.MAX_TARGETS); the detector's target keeps every one
+    teacher_points: int = 0
     init: str = ""  # optional weights to start from
     checkpoint_every: int = 250
     max_side: int = 1200
@@ -247,8 +250,10 @@ class Trainer:
                                           + detector_bce(out1, keypoint_map(kp1, valid1, hw), m1))
         if cfg.w_loc > 0:
             terms["loc"] = cfg.w_loc * localization_loss(out0, out1, H, m0, m1)
-        terms["dis_desc"] = cfg.lambda2 * 0.5 * (teacher_descriptor_loss(out0, kp0, desc0, valid0)
-                                                 + teacher_descriptor_loss(out1, kp1, desc1, valid1))
+        p = cfg.teacher_points or None  # slots are strongest first: a prefix is the strongest
+        terms["dis_desc"] = cfg.lambda2 * 0.5 * (
+            teacher_descriptor_loss(out0, kp0[:, :p], desc0[:, :p], valid0[:, :p])
+            + teacher_descriptor_loss(out1, kp1[:, :p], desc1[:, :p], valid1[:, :p]))
         terms["dis_score"] = cfg.lambda2 * cfg.lambda1 * 0.5 * (teacher_score_loss(out0, ts0, m0)
                                                                 + teacher_score_loss(out1, ts1, m1))
         terms["total"] = sum(terms.values())
