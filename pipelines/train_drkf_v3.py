@@ -232,23 +232,32 @@ def plot_curve(csv_path: Path, png_path: Path) -> None:
 
 
 def plot_comparison(curves: dict[str, Path], png_path: Path, last_step: int | None = None,
-                    title: str = "steerable against invariant student, same teacher") -> None:
+                    title: str = "steerable against invariant student, same teacher",
+                    seconds_per_iteration: dict[str, float] | None = None) -> None:
     """Held-out MMA@3 (upright dashed, rotated solid) of several runs' ``curve.csv`` against
-    iterations, up to ``last_step``."""
+    iterations, up to ``last_step``; with ``seconds_per_iteration`` (per label), a second panel
+    against the compute spent (iterations times that cost)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    panels = 2 if seconds_per_iteration else 1
+    fig, axes = plt.subplots(1, panels, figsize=(6.5 * panels, 4), squeeze=False)
     for i, (label, path) in enumerate(curves.items()):
         with open(path) as f:
             rows = [r for r in csv.DictReader(f) if last_step is None or int(r["step"]) <= last_step]
         steps = [int(r["step"]) for r in rows]
-        for key, style in (("kp_mma3_rotated", "-"), ("kp_mma3_upright", "--")):
-            ax.plot(steps, [float(r[key]) for r in rows], style, color=f"C{i}", marker="o", ms=3,
-                    label=f"{label}, {key.rsplit('_', 1)[1]}")
-    ax.set_xlabel("iteration"); ax.set_ylabel("held-out keypoint MMA@3"); ax.grid(alpha=0.3)
-    ax.legend(fontsize=8); ax.set_title(title)
+        xs = [steps] + ([[s * seconds_per_iteration[label] / 3600 for s in steps]] if panels == 2 else [])
+        for ax, x in zip(axes[0], xs):
+            for key, style in (("kp_mma3_rotated", "-"), ("kp_mma3_upright", "--")):
+                ax.plot(x, [float(r[key]) for r in rows], style, color=f"C{i}", marker="o", ms=3,
+                        label=f"{label}, {key.rsplit('_', 1)[1]}")
+    axes[0, 0].set_xlabel("iteration")
+    if panels == 2:
+        axes[0, 1].set_xlabel("compute (hours on one thread: iterations x measured s / iteration)")
+    for ax in axes[0]:
+        ax.set_ylabel("held-out keypoint MMA@3"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
+    fig.suptitle(title)
     fig.tight_layout(); fig.savefig(png_path, dpi=110); plt.close(fig)
 
 
