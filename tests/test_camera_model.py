@@ -125,8 +125,9 @@ def test_a_wrong_exif_focal_is_mapped_again_with_the_focal_refined(caliterra_rec
                       for name, p in zip(cam.params_info.split(", "), cam.params)]
         db.update_camera(cam)
     gps = {n: exif.read_gps(images / n) for n in sorted(p.name for p in images.iterdir())}
+    # no time limit: both passes must run whatever the machine's load (the limit is tested apart)
     rec = reconstruct.map_and_register(database, images, tmp_path / "out", gps, camera_model="auto",
-                                       hold_focal=True)
+                                       hold_focal=True, time_limit_s=0)
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     note = report["mapping_focal"]
     assert note["held"] is False and "mapped again" in note["reason"], note
