@@ -148,8 +148,9 @@ class Shipper:
                                         "ALIKED by Zhao et al., BSD-3-Clause), shipped in the package",
                              "runtime_dependency": False},
                  "steerer": f"steerers/{name}.npz (the {STEERER} steerer)", "config": cfg}
-        if name == WIDE:
-            entry["widened_from"] = self.init
+        if name == WIDE:  # a continued wide run keeps where the width came from
+            entry["widened_from"] = (shipped_entry(WIDE).get("widened_from", self.init)
+                                     if self.init.startswith(WIDE) else self.init)
         update_card(WEIGHTS_DIR / "MODEL_CARD.json", {name: entry})
         print(f"[{name}] shipped step {step} (rotated MMA@3 {metrics['kp_mma3_rotated']:.3f})", flush=True)
 

@@ -305,6 +305,11 @@ def test_v3_wide_ships_as_its_own_conf_only_once_it_beats_drkf_v3(tmp_path, monk
     assert after["drkf-v3"] == card["weights"]["drkf-v3"] and after["drkf-v3-wide"]["step"] == 3750
     assert (weights / "drkf-v3-wide.pt").is_file() and (steerers / "drkf-v3-wide.npz").read_bytes() == b"the steerer"
     assert v3.ship_bar(v3.WIDE) == 0.65
+    # a continued wide run ships with the card still saying where the width came from
+    shipper.init = "drkf-v3-wide step 3750 (continued)"
+    shipper.ship_if_better(model, 4000, {"kp_mma3_rotated": 0.66})
+    after = json.loads((weights / "MODEL_CARD.json").read_text())["weights"]["drkf-v3-wide"]
+    assert after["step"] == 4000 and after["widened_from"] == "drkf-v3 step 3000 widened 2x (continued)"
 
 
 def test_loader_workers_make_the_same_batches_as_the_loop(tmp_path):
