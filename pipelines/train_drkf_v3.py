@@ -198,17 +198,18 @@ def continue_from_shipped(output: Path, iterations: int, widen_by: int = 1,
         start = int(entry["step"])
         wide = f"-{tag}" if tag else ""
         run, init = f"{NAME}{wide}-from-{start}", output / f"{NAME}{wide}-step{start}.pt"
-        label = f"{NAME} step {start} (continued)"
-        if widen_by > 1:
-            wider = widen(load_model(str(WEIGHTS_DIR / f"{NAME}.pt")), widen_by)
+        shipped = WEIGHTS_DIR / f"{NAME}.pt"
+        if widen_by > 1 or point_hidden:
+            model = load_model(str(shipped))
+            if widen_by > 1:
+                wider, how = widen(model, widen_by), f" widened {widen_by}x"
+            else:
+                wider, how = widen_point_head(model, point_hidden), f", point head {point_hidden} wide"
             save_model(wider, init, wider.meta)
-            label = f"{NAME} step {start} widened {widen_by}x (continued)"
-        elif point_hidden:
-            wider = widen_point_head(load_model(str(WEIGHTS_DIR / f"{NAME}.pt")), point_hidden)
-            save_model(wider, init, wider.meta)
-            label = f"{NAME} step {start}, point head {point_hidden} wide (continued)"
         else:
-            shutil.copyfile(WEIGHTS_DIR / f"{NAME}.pt", init)
+            how = ""
+            shutil.copyfile(shipped, init)
+        label = f"{NAME} step {start}{how} (continued)"
     last = {"run": run, "init": str(init), "start": start, "label": label}
     record.write_text(json.dumps(last, indent=2) + "\n")
     return run, init, start, label
@@ -332,8 +333,7 @@ def main() -> None:
     arch = load_model(str(init)).cfg  # the architecture of the weights it continues
     if args.widen > 1:
         student["stages"] = [list(st) for st in arch.stages]
-    if arch.point_hidden != 256:  # set only what differs, so older runs still resume
-        student["point_hidden"] = arch.point_hidden
+    student["point_hidden"] = arch.point_hidden  # a checkpoint without it reads as the default
     name = WIDE if args.widen > 1 else NAME
     shipper = Shipper(args.output / run, val_images, recipe, args, args.ship, start=start, init=label,
                       steered=not invariant, name=name)

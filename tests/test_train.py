@@ -209,12 +209,12 @@ def test_v3_continues_from_the_shipped_weights_and_resumes_that_run(tmp_path, mo
     assert (run2, start2) == ("drkf-v3-from-1550", 1550) and init2.read_bytes() == b"step 1550"
 
 
-def test_v3_widened_run_starts_from_the_shipped_network_widened_in_its_own_run(tmp_path, monkeypatch):
-    """--from-shipped --widen 2: a frozen widened copy of what ships (same outputs, 2x channels),
-    in its own run folder and record, so the 1x control beside it is not disturbed."""
+def _shipped_v3(tmp_path, monkeypatch):
+    """train_drkf_v3 with an untrained point-head network shipped as drkf-v3 step 3000 in a
+    temporary weights folder: the pipeline, that folder, the network and its card."""
     from conftest import load_pipeline
 
-    from drkf_sfm.models import build_model, load_model, save_model
+    from drkf_sfm.models import build_model, save_model
 
     v3 = load_pipeline("train_drkf_v3")
     weights = tmp_path / "weights"
@@ -224,6 +224,15 @@ def test_v3_widened_run_starts_from_the_shipped_network_widened_in_its_own_run(t
     save_model(shipped, weights / "drkf-v3.pt", {"step": 3000})
     card = {"weights": {"drkf-v3": {"step": 3000, "validation": {"kp_mma3_rotated": 0.5}}}}
     (weights / "MODEL_CARD.json").write_text(json.dumps(card))
+    return v3, weights, shipped, card
+
+
+def test_v3_widened_run_starts_from_the_shipped_network_widened_in_its_own_run(tmp_path, monkeypatch):
+    """--from-shipped --widen 2: a frozen widened copy of what ships (same outputs, 2x channels),
+    in its own run folder and record, so the 1x control beside it is not disturbed."""
+    from drkf_sfm.models import load_model, save_model
+
+    v3, weights, shipped, card = _shipped_v3(tmp_path, monkeypatch)
     runs = tmp_path / "runs"
     run, init, start, label = v3.continue_from_shipped(runs, iterations=100, widen_by=2)
     assert (run, start) == ("drkf-v3-x2-from-3000", 3000) and "widened 2x" in label
@@ -249,18 +258,9 @@ def test_v3_widened_run_starts_from_the_shipped_network_widened_in_its_own_run(t
 def test_v3_continued_with_a_wider_point_head_keeps_its_own_record(tmp_path, monkeypatch):
     """--from-shipped --point-hidden 512: the shipped network with a wider point head (the same
     function), in its own run and record beside the plain continued run."""
-    from conftest import load_pipeline
+    from drkf_sfm.models import load_model, save_model
 
-    from drkf_sfm.models import build_model, load_model, save_model
-
-    v3 = load_pipeline("train_drkf_v3")
-    weights = tmp_path / "weights"
-    weights.mkdir()
-    monkeypatch.setattr(v3, "WEIGHTS_DIR", weights)
-    shipped = build_model("base", desc_head="point")
-    save_model(shipped, weights / "drkf-v3.pt", {"step": 3000})
-    card = {"weights": {"drkf-v3": {"step": 3000, "validation": {"kp_mma3_rotated": 0.5}}}}
-    (weights / "MODEL_CARD.json").write_text(json.dumps(card))
+    v3, weights, shipped, card = _shipped_v3(tmp_path, monkeypatch)
     runs = tmp_path / "runs"
     run, init, start, label = v3.continue_from_shipped(runs, iterations=100, point_hidden=512)
     assert (run, start) == ("drkf-v3-h512-from-3000", 3000) and "point head 512" in label

@@ -20,7 +20,7 @@ import torch
 from tqdm import tqdm
 
 from ..atomic import atomic_path
-from ..models import MOFA, DRKFNet, RKFConv2d, build_model, load_model, save_model
+from ..models import MOFA, DRKFNet, NetConfig, RKFConv2d, build_model, load_model, save_model
 from . import budget
 from .data import HomographyPairs, batch, default_train_dirs, load_images
 from .distill_data import DistillPairs
@@ -78,7 +78,7 @@ class TrainConfig:
     scale_range: list = field(default_factory=lambda: [0.6, 1.5])
     desc_head: str = "dense"  # or "point" (NetConfig)
     stages: list = field(default_factory=list)  # network widths; empty: NetConfig's default
-    point_hidden: int = 256  # hidden width of the point descriptor head (NetConfig)
+    point_hidden: int = NetConfig.point_hidden  # hidden width of the point descriptor head
     # teacher keypoints per view whose descriptors are distilled (the strongest; 0: all, up to
     # distill_data.MAX_TARGETS); the detector's target keeps every one
     teacher_points: int = 0
@@ -110,10 +110,9 @@ class Trainer:
         extra = {"fusion": cfg.fusion, "fusion_init": cfg.fusion_init} if variant == "rkf" else {}
         extra["fine_detector"] = cfg.fine_detector
         extra["desc_head"] = cfg.desc_head
+        extra["point_hidden"] = cfg.point_hidden
         if cfg.stages:
             extra["stages"] = [tuple(st) for st in cfg.stages]
-        if cfg.point_hidden != 256:  # older configs have no such field: set only what differs
-            extra["point_hidden"] = cfg.point_hidden
         self.model = build_model(variant, n_rot=cfg.n_rot, **extra).to(self.device).train()
         if cfg.init:
             self._init_from(cfg.init)
