@@ -44,7 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     gray = cv2.resize(cv2.imread(str(photo), cv2.IMREAD_GRAYSCALE), (1600, 1200), interpolation=cv2.INTER_AREA)
     image = torch.from_numpy(gray).float().div(255)[None, None]
     variant, n_rot = config.pop("variant"), config.pop("n_rot")
-    models = {name: build_model(variant, n_rot, **cfg) for name, cfg in variants(config).items()}
+    # as extraction runs them: batch norm folded, channels-last (DRKFNet.for_inference)
+    models = {name: build_model(variant, n_rot, **cfg).for_inference() for name, cfg in variants(config).items()}
     times: dict[str, list[float]] = {name: [] for name in models}
     with torch.no_grad():
         for m in models.values():

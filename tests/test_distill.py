@@ -215,9 +215,13 @@ def test_steered_descriptor_loss_is_the_plain_one_at_identity():
 def test_separable_max_pool_is_exact():
     from drkf_sfm.models.keypoints import max_pool_stride1
 
-    x = torch.rand(2, 1, 37, 41)
-    for k, p in ((3, 1), (5, 2), (8, 4)):
-        assert torch.equal(max_pool_stride1(x, k, p), torch.nn.functional.max_pool2d(x, k, 1, p))
+    ties = (torch.rand(2, 1, 37, 41) > 0.7).float()  # a mask, as ALIKED's NMS pools: mostly ties
+    for x in (torch.rand(2, 1, 37, 41) - 0.5, ties):
+        for k, p in ((3, 1), (5, 2), (8, 4)):
+            ref = torch.nn.functional.max_pool2d(x, k, 1, p)
+            assert torch.equal(max_pool_stride1(x, k, p), ref)  # shifted views (no gradient)
+            g = x.clone().requires_grad_()
+            assert torch.equal(max_pool_stride1(g, k, p), ref)  # the pooling operator (training)
 
 
 def test_upright_peer_teacher_describes_with_the_peer_itself():

@@ -203,6 +203,27 @@ def test_fine_detector_option_deploys_exactly():
         torch.testing.assert_close(deployed.dense(x)["scores"], model.dense(x)["scores"], atol=1e-4, rtol=0)
 
 
+@pytest.mark.parametrize("variant", ["base", "rkf"])
+def test_inference_copy_folds_batch_norm_and_computes_the_same(variant):
+    """``for_inference`` (what extraction runs): no batch norm left, channels-last weights, and
+    the same maps, descriptors and keypoints as the network it came from."""
+    model = randomize_bn(build_model(variant, desc_head="point", fine_detector=True)).eval()
+    fast = model.for_inference()
+    assert fast.cfg.variant == "base" and model.cfg.variant == variant  # the original is untouched
+    assert not any(isinstance(m, (torch.nn.BatchNorm2d, RKFConv2d)) for m in fast.modules())
+    convs = [m for m in fast.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert convs and all(c.weight.is_contiguous(memory_format=torch.channels_last) for c in convs)
+    x = torch.rand(1, 1, 61, 90)
+    xy = torch.rand(1, 40, 2) * torch.tensor([89.0, 60.0])
+    with torch.no_grad():
+        a, b = model.dense(x), fast.dense(x)
+        torch.testing.assert_close(b["scores"], a["scores"], atol=1e-5, rtol=0)
+        torch.testing.assert_close(b["descriptors"], a["descriptors"], atol=1e-5, rtol=0)
+        torch.testing.assert_close(b["describe"](xy), a["describe"](xy), atol=1e-5, rtol=0)
+    ka, kb = model.extract(x, max_keypoints=50), fast.extract(x, max_keypoints=50)
+    torch.testing.assert_close(kb["keypoints"], ka["keypoints"], atol=1e-4, rtol=0)
+
+
 @pytest.mark.parametrize("name", ["drkf", "base", "drkf-v3-wide"])
 def test_shipped_weights_load_and_extract_on_a_real_image(name):
     import cv2

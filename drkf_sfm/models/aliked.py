@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .keypoints import max_pool_stride1
+
 ALIKED_WEIGHTS_DIR = Path(__file__).parent / "weights" / "aliked"
 
 
@@ -289,7 +291,7 @@ def dkd_keypoints(scores: torch.Tensor, top_k: int, radius: int = 2) -> torch.Te
     k = 2 * radius + 1
 
     def pool(t: torch.Tensor) -> torch.Tensor:
-        return F.max_pool2d(t, k, stride=1, padding=radius)
+        return max_pool_stride1(t, k, radius)
 
     zeros = torch.zeros_like(s)
     max_mask = s == pool(s)

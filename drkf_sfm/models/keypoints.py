@@ -7,10 +7,23 @@ import torch.nn.functional as F
 
 
 def max_pool_stride1(x: torch.Tensor, kernel: int, padding: int) -> torch.Tensor:
-    """``F.max_pool2d(x, kernel, 1, padding)``, exactly, as a row then a column pass: a square
-    window's max is separable, and two 1-D passes cost a fraction of the 2-D one on a CPU."""
-    x = F.max_pool2d(x, (1, kernel), stride=1, padding=(0, padding))
-    return F.max_pool2d(x, (kernel, 1), stride=1, padding=(padding, 0))
+    """``F.max_pool2d(x, kernel, 1, padding)``, exactly. A square window's max is separable;
+    each 1-D pass, without a gradient, is the maximum of ``kernel`` shifted views of the padded
+    map: element-wise passes that cost about a tenth of the pooling operator on a full-resolution
+    map on a CPU (its index bookkeeping). With a gradient it stays the pooling operator, whose
+    backward sends a tie to one element as training always had it."""
+    if x.requires_grad and torch.is_grad_enabled():
+        x = F.max_pool2d(x, (1, kernel), stride=1, padding=(0, padding))
+        return F.max_pool2d(x, (kernel, 1), stride=1, padding=(padding, 0))
+    for dim in (-1, -2):
+        pad = (padding, padding, 0, 0) if dim == -1 else (0, 0, padding, padding)
+        padded = F.pad(x, pad, value=float("-inf"))
+        n = padded.shape[dim] - kernel + 1
+        out = padded.narrow(dim, 0, n)
+        for shift in range(1, kernel):
+            out = torch.maximum(out, padded.narrow(dim, shift, n))
+        x = out
+    return x
 
 
 def simple_nms(scores: torch.Tensor, radius: int) -> torch.Tensor:

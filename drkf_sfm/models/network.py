@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .keypoints import extract_keypoints
 from .rkf import RKFConv2d, deploy_rkf
@@ -77,6 +78,11 @@ class ConvBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.bn(self.conv(x))
         return F.relu(x, inplace=True) if self.relu else x
+
+    def fold_batchnorm(self) -> None:
+        """Fold the (eval-mode) batch norm into the convolution: the same outputs, one pass fewer."""
+        if isinstance(self.bn, nn.BatchNorm2d):
+            self.conv, self.bn = fuse_conv_bn_eval(self.conv.eval(), self.bn.eval()), nn.Identity()
 
 
 class DRKFNet(nn.Module):
@@ -170,6 +176,18 @@ class DRKFNet(nn.Module):
         model.cfg = copy.deepcopy(self.cfg)
         model.cfg.variant = "base"
         return model
+
+    def for_inference(self) -> "DRKFNet":
+        """A copy for extraction only, with the same outputs (to float rounding) in about half
+        the CPU time: RKF folded (``deploy``), every batch norm folded into its convolution, and
+        the convolutions' weights channels-last, oneDNN's fast layout. The two go together: with
+        a batch norm between two convolutions, the layout changes cost what the layout gains.
+        """
+        model = self.deploy() if self.cfg.variant != "base" else copy.deepcopy(self)
+        for m in model.modules():
+            if isinstance(m, ConvBlock):
+                m.fold_batchnorm()
+        return model.to(memory_format=torch.channels_last).eval()
 
 
 def extract_keypoints_from(model: nn.Module, image: torch.Tensor, max_keypoints: int = 4096,

@@ -107,7 +107,7 @@ class DRKFExtractor(ModelExtractor):
         conf = {**self.default_conf, **(conf or {}), **overrides}
         self.check(conf)
         path = weights_path(conf["weights"])
-        model = load_model(str(path), device="cpu")
+        model = load_model(str(path), device="cpu").for_inference()
         if conf["mofa"]:
             model = MOFA(model, int(conf["mofa"]))
         settings = {k: v for k, v in conf.items() if k not in ("weights", "mofa")}
