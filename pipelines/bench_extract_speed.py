@@ -2,7 +2,7 @@
 extraction and matching throughput.
 
     python pipelines/bench_extract_speed.py [--features drkf,drkf-v1,sift,xfeat] [--size 1600x1200]
-        [--threads 2] [--repeats 5] [--device cpu|cuda]
+        [--threads 2] [--repeats 5] [--device cpu|cuda] [--profile]
 
 Interleaved rounds (one photo through every extractor per round, after a warm-up) on real
 caliterra photos resized to ``--size``; the median seconds per photo is the figure. On
@@ -37,6 +37,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--device", default="cpu")
     p.add_argument("--images", type=Path, default=PHOTOS)
+    p.add_argument("--profile", action="store_true",
+                   help="after the timing, the operators of one more extraction per feature (torch.profiler)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     w, h = (int(v) for v in args.size.split("x"))
@@ -68,6 +70,12 @@ def main() -> None:
     for name, t in times.items():
         med = statistics.median(t)
         print(f"| {name} | {med:.3f} | {1 / med:.1f} | {len(feats[name]['keypoints'])} |")
+    if args.profile:
+        for name, ex in extractors.items():
+            with torch.profiler.profile(record_shapes=True) as prof:
+                ex(photos[0])
+            print(f"\n{name}:\n" + prof.key_averages(group_by_input_shape=True).table(
+                sort_by="self_cpu_time_total", row_limit=12))
     if args.device.startswith("cuda"):
         _, matcher = confs.resolve("mutual-nn")
         d = torch.nn.functional.normalize(torch.randn(2, 4096, 128, device=args.device), dim=-1)
