@@ -1,7 +1,7 @@
 """Profile one iteration of the CPU distillation recipe: data, forward and losses, backward, step.
 
     python pipelines/profile_train_step.py --targets runs/v3/teacher [--steerer aliked-n16rot]
-        [--threads 2] [--steps 5]
+        [--threads 2] [--steps 5] [--crop 160 --teacher-points 128]
 
 Uses the training photos whose teacher targets exist at scale 1.0, the v3 student (point head,
 localisation term, started from the shipped ``drkf``), batch 8 of 224 px crops as the ``cpu``
@@ -26,8 +26,11 @@ def main() -> None:
     p.add_argument("--steerer", default="aliked-n16rot", help="'' for the invariant (v2) student")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--crop", type=int, help="crop side (default: the cpu recipe's 224; cpu-fast: 160)")
+    p.add_argument("--teacher-points", type=int, help="teacher keypoints distilled a view (cpu-fast: 128)")
     args = p.parse_args()
-    tr = recipe_trainer(args.targets, args.threads, args.steerer)
+    changes = {k: v for k, v in (("crop", args.crop), ("teacher_points", args.teacher_points)) if v}
+    tr = recipe_trainer(args.targets, args.threads, args.steerer, **changes)
     cfg = tr.cfg
     for _ in range(2):
         tr.step()
