@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from drkf_sfm.models import MOFA, build_model, save_model
+from drkf_sfm.models import MOFA, build_model, load_model, save_model
 from drkf_sfm.train.data import HomographyPairs
 from drkf_sfm.train.loop import TrainConfig, Trainer, train
 from drkf_sfm.train.losses import distillation_loss, warp_points
@@ -107,9 +107,21 @@ def test_distillation_zero_when_student_equals_teacher():
 
 
 def test_distilled_stage_runs_with_mofa_teacher(tmp_path):
-    teacher = save_model(build_model("base"), tmp_path / "teacher.pt")
+    base = build_model("base")
+    for m in base.modules():  # batch norm statistics a trained network would have
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    teacher = save_model(base, tmp_path / "teacher.pt")
     tr = make_trainer(tmp_path, stage="drkf", teacher=str(teacher))
     assert isinstance(tr.teacher, MOFA)
+    # the live teacher runs the inference copy (batch norm folded): the same maps as MOFA over
+    # the network as saved
+    x = torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        folded, plain = tr.teacher.dense(x), MOFA(load_model(str(teacher)), 4).dense(x)
+    for key in ("scores", "descriptors"):
+        torch.testing.assert_close(folded[key], plain[key], atol=1e-5, rtol=0)
     terms = tr.step()
     assert terms["dis_desc"] > 0 and np.isfinite(terms["total"])
 

@@ -120,7 +120,8 @@ class Trainer:
         if self.distilled == "mofa":
             if not cfg.teacher:
                 raise ValueError(f"stage {cfg.stage} needs --teacher (weights of the trained base model)")
-            self.teacher = MOFA(load_model(cfg.teacher).to(self.device).eval(), cfg.n_rot)
+            # batch norm folded, channels-last: the same maps in about half the time
+            self.teacher = MOFA(load_model(cfg.teacher).for_inference().to(self.device), cfg.n_rot)
             for p in self.teacher.parameters():
                 p.requires_grad_(False)
         if images is None:
