@@ -17,7 +17,7 @@ SHARED = next((p / "shared" for p in _REPO.parents if (p / "shared" / "datasets"
 CALITERRA = SHARED / "datasets" / "caliterra" / "images"
 
 # The small real reconstruction that test_reconstruct and test_export share (built once per
-# session): the product's default features and matcher (drkf-v3, matched steered) on two neighbouring
+# session): the product's default features and matcher (drkf-v3-wide, matched steered) on two neighbouring
 # strips flown in opposite directions (images rotated ~180 deg between them), 4 images each:
 # GPS spread 44 x 30 m, far from a straight line.
 RECON_FEATURES = feature_confs.DEFAULT

@@ -200,7 +200,7 @@ def test_reconstructs_default_features_are_matched_steered_with_the_ratio_test(t
     from drkf_sfm.sfm.reconstruct import ReconstructConf
 
     default = ReconstructConf().resolve_matcher()
-    assert default.features == feature_confs.DEFAULT == "drkf-v3"
+    assert default.features == feature_confs.DEFAULT == "drkf-v3-wide"
     assert default.matcher == "mutual-nn-steered-subset@ratio=0.85"
     # features without a measured steered matcher keep plain mutual NN; a named matcher stays
     assert ReconstructConf(features="sift").resolve_matcher().matcher == confs.DEFAULT

@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-DEFAULT = "drkf-v3"  # reconstruct's features (docs/results/sfm.md, "The default")
+DEFAULT = "drkf-v3-wide"  # reconstruct's features (docs/results/sfm.md, "The default")
 DEFAULT_PREPROCESSING = {"grayscale": True, "resize_max": 1600, "interpolation": "cv2_area"}
 
 

@@ -19,8 +19,8 @@ from .matchers.base import BaseMatcher
 DEFAULT = "mutual-nn"
 AUTO = "auto"  # reconstruct's default: the matcher measured best with the features (for_features)
 
-# Features whose best matcher through SfM is not DEFAULT (docs/results/sfm.md, "The default:
-# drkf-v3 steered with the ratio test"): their descriptors are steerable, not invariant.
+# Features whose best matcher through SfM is not DEFAULT (docs/results/sfm.md, "The default"):
+# their descriptors are steerable, not invariant.
 FOR_FEATURES: Mapping[str, str] = MappingProxyType({
     "drkf-v3": "mutual-nn-steered-subset@ratio=0.85",
     "drkf-v3-wide": "mutual-nn-steered-subset@ratio=0.85",  # drkf-v3's, widened: its descriptor space
