@@ -185,6 +185,34 @@ def test_sigkill_mid_write_leaves_a_usable_file(tmp_path):
         assert not list(tmp_path.glob("*.corrupt-*"))
 
 
+def test_objects_past_a_stale_end_of_file_are_salvaged(tmp_path, caplog):
+    """A SIGKILL can leave the superblock's end-of-file address older than the objects written
+    after it (HDF5 then reads neither them nor the links to them): reopening keeps every item
+    written before, warns, and the file can be extended."""
+    path = tmp_path / "f.h5"
+    with h5io.open_output(path, "features", CONF) as f:
+        for i in range(3):
+            h5io.write_features(f, f"d0/a{i}.jpg", _pred(50), (4, 4))
+    size = path.stat().st_size
+    with h5io.open_output(path, "features", CONF) as f:
+        for i in range(3):
+            h5io.write_features(f, f"d{i % 2}/b{i}.jpg", _pred(50), (4, 4))
+    with open(path, "r+b") as fh:  # superblock v0: the end-of-file address is at byte 40
+        fh.seek(40)
+        assert int.from_bytes(fh.read(8), "little") == path.stat().st_size
+        fh.seek(40)
+        fh.write(size.to_bytes(8, "little"))
+    with h5py.File(path, "r") as f, pytest.raises(KeyError):  # what repair used to crash on
+        f["d1"]
+    with caplog.at_level("WARNING"), h5io.open_output(path, "features", CONF) as f:
+        assert h5io.list_names(f) == ["d0/a0.jpg", "d0/a1.jpg", "d0/a2.jpg"]
+        assert h5io.read_features(f, "d0/a2.jpg")["descriptors"].shape == (8, 50)
+        h5io.write_features(f, "d1/c.jpg", _pred(50), (4, 4))
+    assert "kept its 3 complete item(s)" in caplog.text
+    assert h5io.list_names(path) == ["d0/a0.jpg", "d0/a1.jpg", "d0/a2.jpg", "d1/c.jpg"]
+    assert not list(tmp_path.glob("*.salvage"))
+
+
 def test_file_held_by_another_process_is_not_renamed(tmp_path):
     path = tmp_path / "f.h5"
     with h5io.open_output(path, "features", CONF) as f:

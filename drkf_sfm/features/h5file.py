@@ -14,7 +14,11 @@ Crash safety (hloc issue #40), the simplest scheme that a test can kill:
    newer superblock records "open for writing" and a SIGKILLed writer leaves a file that HDF5
    refuses to open without the ``h5clear`` tool. Killing a writer that flushes per item was
    tested to leave a file that opens.
-4. If the file still cannot be opened (disk full, foreign corruption), it is renamed to
+4. A SIGKILL can also leave the superblock's end-of-file address older than objects written
+   after it (seen once in the SIGKILL test under load: "addr overflow" while listing a group).
+   HDF5 then cannot read those objects, nor delete links to them. ``open_output`` salvages
+   such a file: every complete, readable item is copied into a new file that replaces it.
+5. If the file still cannot be opened (disk full, foreign corruption), it is renamed to
    ``X.h5.corrupt-<time>`` with a warning and the run starts a new file: lost work, never a
    crash loop. A file held by another process is a ``UserError`` instead (never renamed).
 
@@ -107,7 +111,11 @@ def open_output(path: str | Path, kind: str, conf_json: str, overwrite: bool = F
         if old != conf_json:
             raise UserError(f"{path} was written with {_label(old)}, not {_label(conf_json)}"
                             f"{_difference(old, conf_json)}; use --overwrite or another output file")
-        removed = repair(f, kind)
+        try:
+            removed = repair(f, kind)
+        except _UNREADABLE as e:
+            f = _salvage(path, f, kind, e)
+            removed = []
         if removed:
             logger.warning(f"warning: {path}: removed {len(removed)} half-written group(s) "
                            f"({', '.join(removed[:3])}) left by an interrupted run")
@@ -142,14 +150,37 @@ def _label(conf_json: str) -> str:
         return f"conf {conf_json or '(none)'}"
 
 
-def leaf_groups(f: h5py.Group) -> list[h5py.Group]:
-    """Groups that directly hold datasets (an image's features, or a pair's matches)."""
+# what h5py raises for an object it cannot read (a link to an address past the end of the file)
+_UNREADABLE = (RuntimeError, OSError, KeyError, ValueError)
+
+
+class _Unreadable(RuntimeError):
+    """Items of the file that HDF5 cannot read, so cannot delete either."""
+
+
+def leaf_groups(f: h5py.Group, unreadable: list[str] | None = None) -> list[h5py.Group]:
+    """Groups that directly hold datasets (an image's features, or a pair's matches). Objects
+    HDF5 cannot read are skipped, and their names appended to ``unreadable`` if given."""
     out = []
+
+    def children(group: h5py.Group):
+        try:
+            keys = list(group.keys())
+        except _UNREADABLE:
+            if unreadable is not None:
+                unreadable.append(group.name)
+            return
+        for key in keys:
+            try:
+                yield group[key]
+            except _UNREADABLE:
+                if unreadable is not None:
+                    unreadable.append(f"{group.name.rstrip('/')}/{key}")
 
     def visit(group: h5py.Group):
         subgroups = []
         has_data = False
-        for item in group.values():
+        for item in children(group):
             if isinstance(item, h5py.Dataset):
                 has_data = True
             elif isinstance(item, h5py.Group):
@@ -174,18 +205,32 @@ def _complete(g: h5py.Group, kind: str | None) -> bool:
     try:
         if kind == "features":
             n = g["keypoints"].shape[0]
-            return g["descriptors"].shape[-1] == n and g["image_size"].shape == (2,) and \
+            ok = g["descriptors"].shape[-1] == n and g["image_size"].shape == (2,) and \
                 all(g[k].shape[:1] == (n,) for k in g if isinstance(g[k], h5py.Dataset)
                     and k not in ("descriptors", "image_size", "keypoints"))
-        return all(k in g for k in _REQUIRED.get(kind, ()))
-    except (KeyError, OSError, ValueError):
+        else:
+            ok = all(k in g for k in _REQUIRED.get(kind, ()))
+        if ok and kind == "features":  # data past the end of the file (pairs: too many to read)
+            ok = all(_last_readable(g[k]) for k in g if isinstance(g[k], h5py.Dataset))
+        return ok
+    except _UNREADABLE:
         return False
+
+
+def _last_readable(d: h5py.Dataset) -> bool:
+    if d.size:
+        d[tuple(slice(s - 1, s) for s in d.shape)]
+    return True
 
 
 def repair(f: h5py.File, kind: str | None = None) -> list[str]:
     """Delete unfinished groups (no done-marker or, for ``kind``, missing / inconsistent
     datasets) and empty groups; returns the removed names."""
-    removed = [g.name.lstrip("/") for g in leaf_groups(f) if g.name != "/" and not _complete(g, kind)]
+    unreadable: list[str] = []
+    removed = [g.name.lstrip("/") for g in leaf_groups(f, unreadable)
+               if g.name != "/" and not _complete(g, kind)]
+    if unreadable:
+        raise _Unreadable(f"{len(unreadable)} unreadable object(s): {', '.join(unreadable[:3])}")
     for name in removed:
         del f[name]
 
@@ -199,6 +244,35 @@ def repair(f: h5py.File, kind: str | None = None) -> list[str]:
 
     prune(f)
     return removed
+
+
+def _salvage(path: Path, f: h5py.File, kind: str, why: Exception) -> h5py.File:
+    """Copy every complete, readable item of open ``f`` into a new file that replaces ``path``
+    (atomically: killed half-way, the old file stays); returns the new file, open to append."""
+    tmp = path.with_name(f"{path.name}.salvage")
+    kept = 0
+    try:
+        with h5py.File(tmp, "w") as out:
+            for key, value in f.attrs.items():
+                out.attrs[key] = value
+            for g in leaf_groups(f, []):
+                if g.name != "/" and _complete(g, kind):
+                    try:
+                        f.copy(g, out, name=g.name)
+                        kept += 1
+                    except _UNREADABLE:
+                        pass
+    except _UNREADABLE:  # not even the root reads: start again (point 5 of the module doc)
+        f.close()
+        tmp.unlink(missing_ok=True)
+        path.rename(path.with_name(f"{path.name}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}"))
+        logger.warning(f"warning: {path} cannot be read ({why}); moved it aside, starting a new file")
+        return h5py.File(path, "w")
+    f.close()
+    os.replace(tmp, path)
+    logger.warning(f"warning: {path} had unreadable parts left by an interrupted run ({why}); "
+                   f"kept its {kept} complete item(s) in a rebuilt file")
+    return h5py.File(path, "a")
 
 
 def handle(file_or_path: H5Like, mode: str = "r"):
