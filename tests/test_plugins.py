@@ -106,8 +106,9 @@ def test_plugin_runs_extract_and_reconstruct_from_the_command_line(plugin_path, 
     subprocess.run(cmd + ["extract", str(images), "--features", "tiny-sift", "-o", str(tmp_path / "f.h5"),
                           "--device", "cpu"], env=env, check=True, capture_output=True)
     assert len(h5io.list_names(tmp_path / "f.h5")) == len(CALITERRA_SUBSET)
+    # the orthophoto at 10 cm, as the shared reconstruction fixture makes it: a ninth of the time
     res = subprocess.run(cmd + ["reconstruct", str(images), "--features", "tiny-sift", "--output",
-                                str(tmp_path / "out"), "--device", "cpu"],
+                                str(tmp_path / "out"), "--device", "cpu", "--ortho-gsd", "0.1"],
                          env=env, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     report = json.loads((tmp_path / "out" / "report.json").read_text())
