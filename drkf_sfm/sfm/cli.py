@@ -106,7 +106,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("images", type=Path, help="folder of photos")
     p.add_argument("--output", "-o", type=Path, required=True, help="output folder")
     p.add_argument("--features", default=DEFAULT_FEATURES,
-                   help="feature conf (default %(default)s; e.g. drkf, aliked-n16rot, sift)")
+                   help="feature conf (default %(default)s; e.g. drkf-v3, 0.4x its time, aliked-n16rot, sift)")
     measured = ", ".join(f"{m} for {f}" for f, m in match_confs.FOR_FEATURES.items())
     p.add_argument("--matcher", default=match_confs.AUTO, metavar="CONF",
                    help=f"matcher conf (default {match_confs.AUTO}: {measured}, {match_confs.DEFAULT} "
