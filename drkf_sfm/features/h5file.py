@@ -79,11 +79,15 @@ def _open_append(path: Path) -> h5py.File:
         if "unable to lock" in msg or ("already open" in msg and "h5clear" not in msg):
             raise UserError(f"{path} is open in another process (or in this one); "
                             "wait for it to finish or pick another output") from None
-        bad = path.with_name(f"{path.name}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}")
-        path.rename(bad)
-        logger.warning(f"warning: {path} cannot be opened ({msg}); moved it to {bad.name} "
-                       "and starting a new file")
-        return h5py.File(path, "w")
+        return _start_over(path, f"cannot be opened ({msg})")
+
+
+def _start_over(path: Path, why: str) -> h5py.File:
+    """Move an unusable file aside as ``X.h5.corrupt-<time>`` and start a new one (module doc, 5)."""
+    bad = path.with_name(f"{path.name}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}")
+    path.rename(bad)
+    logger.warning(f"warning: {path} {why}; moved it to {bad.name} and starting a new file")
+    return h5py.File(path, "w")
 
 
 def open_output(path: str | Path, kind: str, conf_json: str, overwrite: bool = False) -> h5py.File:
@@ -205,14 +209,14 @@ def _complete(g: h5py.Group, kind: str | None) -> bool:
     try:
         if kind == "features":
             n = g["keypoints"].shape[0]
-            ok = g["descriptors"].shape[-1] == n and g["image_size"].shape == (2,) and \
-                all(g[k].shape[:1] == (n,) for k in g if isinstance(g[k], h5py.Dataset)
-                    and k not in ("descriptors", "image_size", "keypoints"))
-        else:
-            ok = all(k in g for k in _REQUIRED.get(kind, ()))
-        if ok and kind == "features":  # data past the end of the file (pairs: too many to read)
-            ok = all(_last_readable(g[k]) for k in g if isinstance(g[k], h5py.Dataset))
-        return ok
+            arrays = [g[k] for k in g if isinstance(g[k], h5py.Dataset)]
+            # the last element of each array: its data may lie past the end of the file (not
+            # checked for pairs: too many to read at every open)
+            return g["descriptors"].shape[-1] == n and g["image_size"].shape == (2,) and \
+                all(d.shape[:1] == (n,) for d in arrays
+                    if d.name.rsplit("/", 1)[-1] not in ("descriptors", "image_size", "keypoints")) and \
+                all(_last_readable(d) for d in arrays)
+        return all(k in g for k in _REQUIRED.get(kind, ()))
     except _UNREADABLE:
         return False
 
@@ -255,19 +259,17 @@ def _salvage(path: Path, f: h5py.File, kind: str, why: Exception) -> h5py.File:
         with h5py.File(tmp, "w") as out:
             for key, value in f.attrs.items():
                 out.attrs[key] = value
-            for g in leaf_groups(f, []):
+            for g in leaf_groups(f):
                 if g.name != "/" and _complete(g, kind):
                     try:
                         f.copy(g, out, name=g.name)
                         kept += 1
                     except _UNREADABLE:
                         pass
-    except _UNREADABLE:  # not even the root reads: start again (point 5 of the module doc)
+    except _UNREADABLE:  # not even the root reads
         f.close()
         tmp.unlink(missing_ok=True)
-        path.rename(path.with_name(f"{path.name}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}"))
-        logger.warning(f"warning: {path} cannot be read ({why}); moved it aside, starting a new file")
-        return h5py.File(path, "w")
+        return _start_over(path, f"cannot be read ({why})")
     f.close()
     os.replace(tmp, path)
     logger.warning(f"warning: {path} had unreadable parts left by an interrupted run ({why}); "
