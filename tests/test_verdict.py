@@ -110,14 +110,16 @@ def test_the_map_stage_stops_at_its_time_limit_and_says_so(run, tmp_path):
                      "--output", str(out), "--map-time-limit", "1", "--keep-going"])
     assert code == 0
     report = json.loads((out / "report.json").read_text())
-    assert report["map_time_limit"] == {"limit_s": 1.0, "reached": True}
+    limit = report["map_time_limit"]  # the attempt kept: the first or a rung, each with its share
+    assert limit["limit_s"] == 1.0 and limit["reached"] and limit["attempt_limit_s"] <= 1.0
     assert report["verdict"]["verdict"] in (verdict.SUSPECT, verdict.FAILED)
     assert any("time limit" in r for r in report["verdict"]["reasons"])
     assert report["timings_s"]["map"] < 15 and time.monotonic() - start < 120
 
 
 def test_the_default_time_limit_is_recorded(run):
-    """1600 x 1200 photos get the reference limit, 20 s + 4 s a photo."""
+    """1600 x 1200 photos get the reference limit, 20 s + 4 s a photo for the first attempt
+    and half of it again for the rungs."""
     import pycolmap
 
     from drkf_sfm.sfm import mapping
@@ -126,17 +128,19 @@ def test_the_default_time_limit_is_recorded(run):
         num_images, pixels = db.num_images(), mapping.database_pixels(db)
     assert pixels == 1600 * 1200
     limit = _real(run)["map_time_limit"]
-    assert limit == {"limit_s": 20.0 + 4.0 * num_images, "reached": False}
+    assert limit["limit_s"] == 1.5 * (20.0 + 4.0 * num_images) and not limit["reached"]
+    assert abs(limit["attempt_limit_s"] - (20.0 + 4.0 * num_images)) < 1.0
 
 
 def test_the_default_time_limit_shrinks_with_the_photos():
     from drkf_sfm.sfm.time_limit import default_time_limit
 
-    assert default_time_limit(30, 1600 * 1200) == default_time_limit(30) == 140.0
-    assert default_time_limit(30, 4000 * 3000) == 140.0  # extraction works at 1600 px at most
-    assert default_time_limit(30, 640 * 480) == 56.0  # 0.4x: 8 s + 1.6 s a photo
-    assert default_time_limit(30, 320 * 240) == 28.0
-    assert default_time_limit(30, 0) == 140.0
+    # the first attempt's 20 s + 4 s a photo, and half of it again for the rungs
+    assert default_time_limit(30, 1600 * 1200) == default_time_limit(30) == 210.0
+    assert default_time_limit(30, 4000 * 3000) == 210.0  # extraction works at 1600 px at most
+    assert default_time_limit(30, 640 * 480) == 84.0  # 0.4x: 8 s + 1.6 s a photo, 1.5x
+    assert default_time_limit(30, 320 * 240) == 42.0
+    assert default_time_limit(30, 0) == 210.0
 
 
 def test_a_failed_check_is_the_first_reason():

@@ -23,6 +23,7 @@ from . import camera_model as camera_models
 from . import database, focal_trial, georef, mapping, report, verdict
 from . import rolling_shutter as rolling
 from .stages import Stages
+from .time_limit import FIRST_ATTEMPT_SHARE
 
 logger = logging.getLogger(__name__)
 
@@ -31,21 +32,24 @@ GEOREF_MAX_ERROR = 15.0
 RECOVER = ("auto", "always", "never")
 # What a mapping attempt leaves in its Stages' data, carried over from the attempt kept.
 ATTEMPT_KEYS = ("rescue", "mapping_focal", "camera_model", "rolling_shutter", "focal_at_prior",
-                "focal_vs_prior", "warnings", "dropped_far_from_gps")
-REPORT_KEYS = (*ATTEMPT_KEYS, "steering", "map_time_limit", "recovery")
+                "focal_vs_prior", "warnings", "dropped_far_from_gps", "map_time_limit")
+REPORT_KEYS = (*ATTEMPT_KEYS, "steering", "recovery")
 # The rungs, in order; each applies only where it changes something (``_rungs``).
 RUNGS = ("focal-held", "focal-refined", "strong-priors", "without-contradicting")
 MAX_LEFT_OUT_SHARE = 0.3  # "without-contradicting" leaves out at most this share of the photos
-MIN_TIME_SHARE = 0.5  # a rung starts only with this share of the first attempt's time left
+# Each rung gets an equal share of the time the first attempt left (time_limit.FIRST_ATTEMPT_SHARE
+# keeps some); a rung whose share would be shorter than this does not start.
+MIN_RUNG_S = 5.0
 
 
 class _Attempt:
     """One way of mapping the database, into ``folder`` (its model in ``sparse/0``)."""
 
     def __init__(self, name: str, folder: Path, stages: Stages, options: Mapping[str, Any],
-                 hold_focal: bool):
+                 hold_focal: bool, deadline: mapping.Deadline | None = None):
         self.name, self.folder, self.stages = name, folder, stages
         self.options, self.hold_focal = dict(options), hold_focal
+        self.deadline = deadline or mapping.Deadline(None)
         self.rec: pycolmap.Reconstruction | None = None
         self.geo: georef.GeoResult | None = None
         self.report: dict[str, Any] = {}
@@ -79,16 +83,16 @@ class _Stage:
                 return mapping.run_mapping(self.database_path, self.image_dir, a.model_dir,
                                            use_priors=self.use_priors, verbose=self.verbose,
                                            options=options, mapper=self.mapper, notes=timer.data,
-                                           hold_focal=auto and a.hold_focal, deadline=self.deadline)
+                                           hold_focal=auto and a.hold_focal, deadline=a.deadline)
 
         rec = camera_models.map_and_refine(map_once, a.options, timer, refine_lens=auto,
-                                           out_of_time=self.deadline.passed)
+                                           out_of_time=a.deadline.passed)
         if rec is not None and self.readout_s > 0:
             t1 = time.perf_counter()
-            timer.data["rolling_shutter"] = self.correct_readout(rec)
+            timer.data["rolling_shutter"] = self.correct_readout(rec, a.deadline)
             timer.add("map", time.perf_counter() - t1)  # part of the map stage's time
         if rec is not None and auto and mapping.user_focal_choice(a.options) is None \
-                and not self.deadline.passed():
+                and not a.deadline.passed():
             t1 = time.perf_counter()
             rec, decision = focal_trial.focal_at_prior(
                 rec, focal_trial.prior_focals(self.database_path))
@@ -104,12 +108,14 @@ class _Stage:
             timer.data["focal_vs_prior"] = table
             if warnings:
                 timer.data["warnings"] = warnings
+        timer.data["map_time_limit"] = a.deadline.note()
         a.rec, a.seconds = rec, time.perf_counter() - t0
 
-    def correct_readout(self, rec: pycolmap.Reconstruction) -> dict[str, Any]:
+    def correct_readout(self, rec: pycolmap.Reconstruction,
+                        deadline: mapping.Deadline) -> dict[str, Any]:
         """The rolling-shutter correction of ``rec`` in place; what was done, for the report."""
         names = sorted(im.name for im in rec.images.values() if im.has_pose)
-        if self.deadline.passed():
+        if deadline.passed():
             msg = "rolling-shutter correction skipped: the map stage's time limit was reached"
             logger.warning("[map] %s", msg)
             return {"readout_s": self.readout_s, "photos_corrected": 0, "skipped": msg}
@@ -171,19 +177,29 @@ def _rungs(first: _Attempt, stage: _Stage, num_images: int) -> list[tuple[str, d
     out = []
     auto = stage.camera_model == camera_models.AUTO
     can_hold = auto and mapping.holds_focal(stage.database_path, stage.use_priors)
+    # A focal mapped far from a trusted EXIF prior is a visible cause: the focal-held rung goes
+    # first (it does already) and every later rung holds the focal too
+    hold = first.hold_focal or (can_hold and focal_ran_away(first.report))
     if can_hold and not first.hold_focal:
         out.append(("focal-held", first.options, True))
     elif auto and first.hold_focal:
         out.append(("focal-refined", first.options, False))
     if stage.use_priors and stage.mapper != "global":
         out.append(("strong-priors", {**first.options, "use_robust_loss_on_prior_position": False},
-                    first.hold_focal))
+                    hold))
     off = first.report["verdict"]["inconsistent"]
     if off and len(off) <= MAX_LEFT_OUT_SHARE * num_images and stage.mapper == "incremental":
         with pycolmap.Database.open(str(stage.database_path)) as db:
             keep = sorted(im.name for im in db.read_all_images() if im.name not in off)
-        out.append(("without-contradicting", {**first.options, "image_names": keep}, first.hold_focal))
+        out.append(("without-contradicting", {**first.options, "image_names": keep}, hold))
     return out
+
+
+def focal_ran_away(rep: Mapping[str, Any]) -> bool:
+    """Whether a camera's mapped focal is more than ``focal_trial.MAX_PRIOR_DEVIATION`` off its
+    EXIF prior in report ``rep`` (its ``focal_vs_prior``)."""
+    return any(abs(row["ratio"] - 1) > focal_trial.MAX_PRIOR_DEVIATION
+               for row in (rep.get("focal_vs_prior") or {}).values())
 
 
 def _record(a: _Attempt) -> dict[str, Any]:
@@ -199,19 +215,20 @@ def _recover(first: _Attempt, stage: _Stage, output_dir: Path, num_images: int,
     """Try the rungs after a first attempt that is not good (``every``: all of them, not
     only until one is good); the best attempt by ``_rank``."""
     tried, best, stopped = [first], first, None
-    for name, options, hold in _rungs(first, stage, num_images):
-        left = stage.deadline.left()
-        if left is not None and left < MIN_TIME_SHARE * first.seconds:
-            # a mapping that cannot finish would only reach the limit and be worse
-            logger.warning("[recover] %d s left of the map stage's time limit, less than half the "
-                           "first attempt's %.0f s: no further attempt", left, first.seconds)
+    rungs = _rungs(first, stage, num_images)
+    for i, (name, options, hold) in enumerate(rungs):
+        share = stage.deadline.share(1 / (len(rungs) - i))  # the rungs left share the time left
+        if share.limit_s is not None and share.limit_s < MIN_RUNG_S:
+            logger.warning("[recover] %.0f s left of the map stage's time limit for %d more "
+                           "attempt(s): no further attempt", stage.deadline.left(), len(rungs) - i)
             stopped = "not enough time left for another attempt"
             break
         folder = output_dir / "recovery" / name
         shutil.rmtree(folder, ignore_errors=True)
         folder.mkdir(parents=True)
-        logger.info("[recover] verdict %s: trying %s", best.report["verdict"]["verdict"], name)
-        a = stage.attempt(_Attempt(name, folder, Stages(folder), options, hold))
+        logger.info("[recover] verdict %s: trying %s%s", best.report["verdict"]["verdict"], name,
+                    "" if share.limit_s is None else f" (up to {share.limit_s:.0f} s)")
+        a = stage.attempt(_Attempt(name, folder, Stages(folder), options, hold, share))
         tried.append(a)
         if a.rec is not None and _rank(a) < _rank(best):
             best = a
@@ -257,13 +274,14 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     stage = _Stage(database_path, image_dir, gps, use_priors, verbose, max_error, vertical,
                    mapper, camera_model, gps_sigma_h, settings, deadline,
                    readout_s=rolling_shutter_readout)
-    first = _Attempt("first", output_dir, timer, mapper_options or {}, hold_focal)
+    # the first attempt leaves the rungs their share of the limit
+    first_deadline = deadline if recover == "never" else deadline.share(FIRST_ATTEMPT_SHARE)
+    first = _Attempt("first", output_dir, timer, mapper_options or {}, hold_focal, first_deadline)
     mapped = not (skip_mapping and mapping.is_complete(first.model_dir))
     if mapped:
         logger.info("[map] %s mapping%s", mapper, " with GPS priors" if use_priors else "")
         timer.data.pop("recovery", None)
         stage.map(first)
-        timer.data["map_time_limit"] = deadline.note()
     else:
         timer.skip("map")
         first.rec = pycolmap.Reconstruction(str(first.model_dir))
@@ -272,10 +290,9 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     kept = first
     wanted = recover == "always" or (recover == "auto" and
                                      first.report["verdict"]["verdict"] != verdict.GOOD)
-    if mapped and wanted and first.rec is not None:
+    if mapped and wanted:  # a first attempt with no model at all is recovered too
         kept = _recover(first, stage, output_dir, num_db_images, every=recover == "always")
         timer.add("map", sum(a["seconds"] for a in timer.data["recovery"]["tried"][1:]))
-        timer.data["map_time_limit"] = deadline.note()
         if kept is not first:
             shutil.rmtree(first.model_dir, ignore_errors=True)
             shutil.copytree(kept.model_dir, first.model_dir)

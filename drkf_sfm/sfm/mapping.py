@@ -10,9 +10,11 @@ three end in the same ENU frame.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import shutil
 import threading
+import time
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -112,9 +114,9 @@ class _Progress:
     callbacks (called after the initial pair and after each further image is registered), so
     a long mapping shows a sign of life and an estimate at no cost to the mapper."""
 
-    def __init__(self, num_images: int) -> None:
+    def __init__(self, num_images: int, start: int = 0, stall: "Stall | None" = None) -> None:
         self.bar = tqdm(total=num_images, desc="[map] images registered", unit="img")
-        self.model = 0
+        self.bar.n, self.model, self.stall = start, 0, stall
 
     def initial_pair(self) -> None:
         # Each new model (a restart after a failed start, or a second block) counts from 2.
@@ -123,15 +125,62 @@ class _Progress:
             self.bar.set_postfix_str(f"model {self.model}", refresh=False)
         self.bar.n = 2
         self.bar.refresh()
+        if self.stall is not None:
+            self.stall.registered(2)
 
     def next_image(self) -> None:
         self.bar.update(1)
+        if self.stall is not None:
+            self.stall.registered(self.bar.n)
 
     def __enter__(self) -> "_Progress":
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.bar.close()
+
+
+class Stall:
+    """Stops an incremental pass (through pycolmap's cancellation token) once its largest
+    model has not grown for ``seconds``: a mapper that cannot succeed keeps starting small
+    models, or retrying the last photos, until its time limit; the models built so far are
+    kept, as at the limit. A pass whose model holds every photo is never stopped."""
+
+    def __init__(self, seconds: float, num_images: int, start: int = 0) -> None:
+        self.token = pycolmap.CancellationToken()
+        self.seconds, self.num_images = seconds, num_images
+        self.best, self.last, self.stalled = start, time.monotonic(), False
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="map-stall", daemon=True)
+
+    def registered(self, size: int) -> None:
+        """The model being built now holds ``size`` photos."""
+        if size > self.best:
+            self.best, self.last = size, time.monotonic()
+
+    def _watch(self) -> None:
+        while not self._done.wait(min(1.0, self.seconds / 4)):
+            if self.best < self.num_images and time.monotonic() - self.last > self.seconds:
+                self.stalled = True
+                self.token.cancel()
+                return
+
+    def __enter__(self) -> "Stall":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join()
+
+
+def _models_on_disk(work: Path) -> dict[int, pycolmap.Reconstruction]:
+    """The models a cancelled incremental pass left in ``work`` (``work/<idx>``)."""
+    out = {}
+    for d in sorted(work.iterdir()):
+        if d.name.isdigit() and is_complete(d):
+            out[int(d.name)] = pycolmap.Reconstruction(str(d))
+    return out
 
 
 def check_mapper(mapper: str) -> str:
@@ -151,14 +200,26 @@ def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: b
     left = deadline.left() if deadline is not None else None
     limit = {"max_runtime_seconds": left} if left is not None else {}
     set_options(pipeline, {**incremental_defaults(fixed_focal), **limit, **options})
-    with _Progress(num_images) as progress, logging_redirect_tqdm():
-        return pycolmap.incremental_mapping(
-            str(database_path), str(image_dir), str(work), options=pipeline,
-            input_path=str(input_path or ""),
-            initial_image_pair_callback=progress.initial_pair,
-            next_image_callback=progress.next_image)
-        if deadline is not None:
-            deadline.passed()
+    start = pycolmap.Reconstruction(str(input_path)).num_reg_images() if input_path else 0
+    stall_s = deadline.stall_s() if deadline is not None else None
+    stall = Stall(stall_s, num_images, start) if stall_s else None
+    with _Progress(num_images, start, stall) as progress, logging_redirect_tqdm(), \
+            (stall or contextlib.nullcontext()):
+        try:
+            return pycolmap.incremental_mapping(
+                str(database_path), str(image_dir), str(work), options=pipeline,
+                input_path=str(input_path or ""),
+                initial_image_pair_callback=progress.initial_pair,
+                next_image_callback=progress.next_image,
+                cancellation_token=stall.token if stall else None)
+        except InterruptedError:  # the stall watch cancelled the pass: its models are on disk
+            if stall is None or not stall.stalled:
+                raise
+            logger.warning("[map] the largest model (%d photos) has not grown for %.0f s: this "
+                           "pass is stopped and its models kept", stall.best, stall.seconds)
+            if deadline is not None:
+                deadline.stalled = stall.seconds
+            return _models_on_disk(work)
 
 
 def _global(database_path: Path, image_dir: Path, work: Path, use_priors: bool,

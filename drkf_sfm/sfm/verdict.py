@@ -129,7 +129,8 @@ def decide(report: Mapping[str, Any], sigma_h: float, nadir_block: bool) -> dict
         worst = max(worst, status, key=RANK.__getitem__)
     limit = report.get("map_time_limit") or {}
     if limit.get("reached"):
-        reasons.append((RANK[SUSPECT], f"mapping stopped at its time limit ({limit['limit_s']:.0f} s): "
+        seconds = limit.get("attempt_limit_s") or limit["limit_s"]
+        reasons.append((RANK[SUSPECT], f"mapping stopped at its time limit ({seconds:.0f} s): "
                         "the model is what was built by then (a busy or slow machine reaches it sooner: "
                         "run again with --map-time-limit SECONDS, or 0 for none)"))
         worst = max(worst, SUSPECT, key=RANK.__getitem__)
