@@ -21,6 +21,7 @@ on open); ``open_output`` and ``open_input`` are re-exported here.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
