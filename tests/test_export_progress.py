@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from drkf_sfm.sfm import mapping
+from drkf_sfm.sfm import map_progress
 
 
 def test_progress_counts_registered_images_per_model(capsys):
-    with mapping._Progress(10) as p:
+    with map_progress.Progress(10) as p:
         p.initial_pair()              # first model: the initial pair is 2 images
         for _ in range(3):
             p.next_image()

@@ -1,4 +1,4 @@
-"""Each mapper (incremental, global, hierarchical) reconstructs a small simulated survey and
+"""Each mapper (incremental, global, hierarchical, gps-seeded) reconstructs a small simulated survey and
 recovers the true poses; every model is geo-registered."""
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def survey(tmp_path_factory):
     return {"images": root / "survey" / "images", "truth": truth, "out": root / "out"}
 
 
-@pytest.mark.parametrize("mapper", ["incremental", "global", "hierarchical"])
+@pytest.mark.parametrize("mapper", ["incremental", "global", "hierarchical", "gps-seeded"])
 def test_mapper_recovers_true_poses(survey, mapper):
     # One output folder: the first mapper runs every stage, the others only map again.
     rec = reconstruct.run(survey["images"], survey["out"], mapper=mapper,
@@ -94,15 +94,15 @@ def test_a_mapper_without_callbacks_shows_it_is_alive(monkeypatch, capsys, tmp_p
     import re
     import time
 
-    from drkf_sfm.sfm import mapping
+    from drkf_sfm.sfm import map_progress
 
-    monkeypatch.setattr(mapping, "HEARTBEAT_S", 0.05)
+    monkeypatch.setattr(map_progress, "HEARTBEAT_S", 0.05)
 
     def slow_mapper(database, images, work, options):
         time.sleep(0.6)
         return {0: "model"}
 
-    models = mapping._one_run("global", slow_mapper, tmp_path / "db", tmp_path, tmp_path, None)
+    models = map_progress.one_run("global", slow_mapper, tmp_path / "db", tmp_path, tmp_path, None)
     assert models == {0: "model"}
     err = capsys.readouterr().err
     redraws = re.findall(r"\[map\] global SfM:\s+0%", err)

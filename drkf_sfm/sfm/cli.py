@@ -117,8 +117,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resize-max", type=int, default=1600)
     p.add_argument("--device", default="auto")
     p.add_argument("--mapper", choices=MAPPERS, default="incremental",
-                   help="pycolmap mapper: incremental (default), global (GLOMAP) or "
-                        "hierarchical (clusters mapped incrementally, then merged)")
+                   help="pycolmap mapper: incremental (default), global (GLOMAP), "
+                        "hierarchical (clusters mapped incrementally, then merged) or "
+                        "gps-seeded (cameras placed at their GPS, oriented by rotation "
+                        "averaging, then adjusted with the GPS priors: for surveys that "
+                        "fragment; also a recovery rung)")
     p.add_argument("--mapper-option", action="append", default=[], metavar="NAME=VALUE",
                    help="a field of the mapper's pycolmap options (IncrementalPipelineOptions, "
                         "GlobalPipelineOptions, HierarchicalPipelineOptions), e.g. "

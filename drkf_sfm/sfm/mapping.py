@@ -13,8 +13,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import shutil
-import threading
-import time
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -23,6 +21,8 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..errors import UserError
+from . import gps_seeded
+from .map_progress import Progress, Stall, one_run
 from . import rescue as rescue_pass
 from .database import set_colmap_verbosity
 from .time_limit import Deadline, database_pixels, default_time_limit  # noqa: F401 (the stage's API)
@@ -30,7 +30,7 @@ from .time_limit import Deadline, database_pixels, default_time_limit  # noqa: F
 logger = logging.getLogger(__name__)
 
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin")
-MAPPERS = ("incremental", "global", "hierarchical")
+MAPPERS = ("incremental", "global", "hierarchical", "gps-seeded")
 # Global bundle adjustment on a subset of the points that still covers every image (COLMAP's
 # ba_global_ignore_redundant_points3D): about half the mapping time with priors, the same photos
 # and, after --camera-model auto's final full adjustment, the same error (docs/results.md,
@@ -109,71 +109,6 @@ def database_has_priors(database_path: str | Path) -> bool:
         return db.num_pose_priors() > 0
 
 
-class _Progress:
-    """A tqdm bar of the images registered in the model being built, fed by pycolmap's mapper
-    callbacks (called after the initial pair and after each further image is registered), so
-    a long mapping shows a sign of life and an estimate at no cost to the mapper."""
-
-    def __init__(self, num_images: int, start: int = 0, stall: "Stall | None" = None) -> None:
-        self.bar = tqdm(total=num_images, desc="[map] images registered", unit="img")
-        self.bar.n, self.model, self.stall = start, 0, stall
-
-    def initial_pair(self) -> None:
-        # Each new model (a restart after a failed start, or a second block) counts from 2.
-        self.model += 1
-        if self.model > 1:
-            self.bar.set_postfix_str(f"model {self.model}", refresh=False)
-        self.bar.n = 2
-        self.bar.refresh()
-        if self.stall is not None:
-            self.stall.registered(2)
-
-    def next_image(self) -> None:
-        self.bar.update(1)
-        if self.stall is not None:
-            self.stall.registered(self.bar.n)
-
-    def __enter__(self) -> "_Progress":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.bar.close()
-
-
-class Stall:
-    """Stops an incremental pass (through pycolmap's cancellation token) once its largest
-    model has not grown for ``seconds``: a mapper that cannot succeed keeps starting small
-    models, or retrying the last photos, until its time limit; the models built so far are
-    kept, as at the limit. A pass whose model holds every photo is never stopped."""
-
-    def __init__(self, seconds: float, num_images: int, start: int = 0) -> None:
-        self.token = pycolmap.CancellationToken()
-        self.seconds, self.num_images = seconds, num_images
-        self.best, self.last, self.stalled = start, time.monotonic(), False
-        self._done = threading.Event()
-        self._thread = threading.Thread(target=self._watch, name="map-stall", daemon=True)
-
-    def registered(self, size: int) -> None:
-        """The model being built now holds ``size`` photos."""
-        if size > self.best:
-            self.best, self.last = size, time.monotonic()
-
-    def _watch(self) -> None:
-        while not self._done.wait(min(1.0, self.seconds / 4)):
-            if self.best < self.num_images and time.monotonic() - self.last > self.seconds:
-                self.stalled = True
-                self.token.cancel()
-                return
-
-    def __enter__(self) -> "Stall":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._done.set()
-        self._thread.join()
-
-
 def _models_on_disk(work: Path) -> dict[int, pycolmap.Reconstruction]:
     """The models a cancelled incremental pass left in ``work`` (``work/<idx>``)."""
     out = {}
@@ -203,7 +138,7 @@ def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: b
     start = pycolmap.Reconstruction(str(input_path)).num_reg_images() if input_path else 0
     stall_s = deadline.stall_s() if deadline is not None else None
     stall = Stall(stall_s, num_images, start) if stall_s else None
-    with _Progress(num_images, start, stall) as progress, logging_redirect_tqdm(), \
+    with Progress(num_images, start, stall) as progress, logging_redirect_tqdm(), \
             (stall or contextlib.nullcontext()):
         try:
             return pycolmap.incremental_mapping(
@@ -233,7 +168,7 @@ def _global(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
     pipeline.mapper.random_seed = random_seed
     pipeline.mapper.num_threads = num_threads
     set_options(pipeline, options, "pycolmap.GlobalPipelineOptions")
-    return _one_run("global", pycolmap.global_mapping, database_path, image_dir, work, pipeline)
+    return one_run("global", pycolmap.global_mapping, database_path, image_dir, work, pipeline)
 
 
 def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
@@ -248,7 +183,7 @@ def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: 
     set_options(inc, incremental_defaults(fixed_focal))
     set_options(pipeline, hierarchical_options(pipeline, options),
                 "pycolmap.HierarchicalPipelineOptions")
-    return _one_run("hierarchical", pycolmap.hierarchical_mapping, database_path, image_dir, work,
+    return one_run("hierarchical", pycolmap.hierarchical_mapping, database_path, image_dir, work,
                     pipeline)
 
 
@@ -271,40 +206,30 @@ def incremental_part(options: Mapping[str, Any]) -> dict[str, Any]:
     return {k[len(prefix):]: v for k, v in routed.items() if k.startswith(prefix)}
 
 
-HEARTBEAT_S = 5.0  # how often the bar of a mapper without callbacks redraws its elapsed time
-
-
-def _one_run(name: str, mapping_fn: Any, database_path: Path, image_dir: Path, work: Path,
-             pipeline: Any) -> dict:
-    """A mapper without per-image callbacks: one step of progress for the whole run, redrawn
-    every ``HEARTBEAT_S`` so its elapsed time shows the run is alive (it can take an hour)."""
-    with logging_redirect_tqdm(), tqdm(total=1, desc=f"[map] {name} SfM", unit="run") as bar:
-        done = threading.Event()
-
-        def heartbeat() -> None:  # pycolmap releases the GIL while it maps (seen: 5 s ticks)
-            while not done.wait(HEARTBEAT_S):
-                bar.refresh()
-
-        beat = threading.Thread(target=heartbeat, name="map-heartbeat", daemon=True)
-        beat.start()
-        try:
-            models = mapping_fn(str(database_path), str(image_dir), str(work), options=pipeline)
-        finally:
-            done.set()
-            beat.join()
-        bar.update(1)
-    return models
-
-
 def _non_empty(models: Mapping[int, pycolmap.Reconstruction] | None
                ) -> dict[int, pycolmap.Reconstruction]:
     return {k: m for k, m in (models or {}).items() if m.num_reg_images() > 0}
 
 
-_RUNNERS = {"incremental": _incremental, "global": _global, "hierarchical": _hierarchical}
+def _gps_seeded(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
+                random_seed: int, num_threads: int, options: Mapping[str, Any],
+                num_images: int, fixed_focal: bool = False, deadline: Deadline | None = None) -> dict:
+    if any(k != FOCAL_OPTION for k in options):  # the focal choice is read by run_mapping
+        raise UserError(f"the gps-seeded mapper takes no --mapper-option but {FOCAL_OPTION}")
+    if not use_priors:
+        raise UserError("the gps-seeded mapper needs GPS priors: photos with EXIF GPS, and "
+                        "priors not turned off")
+    with tqdm(total=1, desc="[map] gps-seeded SfM", unit="run") as bar:
+        models = gps_seeded.run(database_path, image_dir, work, refine_focal=not fixed_focal)
+        bar.update(1)
+    return models
+
+
+_RUNNERS = {"incremental": _incremental, "global": _global, "hierarchical": _hierarchical,
+            "gps-seeded": _gps_seeded}
 # The mappers whose left-out photos get the incremental second pass, which adds the GPS priors:
 # their models are in the priors' frame already; global's is in a frame of its own.
-RESCUED = ("incremental", "hierarchical")
+RESCUED = ("incremental", "hierarchical", "gps-seeded")
 
 
 def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str | Path,
@@ -341,7 +266,9 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     choice = user_focal_choice(options)
     freed = choice is not None and bool(choice[1])  # the user's choice: COLMAP's defaults
     # the global mapper takes no priors, so nothing holds its scale against a held focal
-    fixed_focal = (hold_focal and not freed and mapper != "global"
+    # the gps-seeded mapper's poses come from GPS at the EXIF focal: it holds that focal
+    # wherever there is one (the lens refinement of --camera-model auto frees it afterwards)
+    fixed_focal = ((hold_focal or mapper == "gps-seeded") and not freed and mapper != "global"
                    and holds_focal(database_path, use_priors))
     if notes is not None:
         notes["mapping_focal"] = _focal_note(fixed_focal, use_priors, mapper, options or {},
@@ -379,14 +306,18 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         logger.warning("[map] the map stage's time limit (%.0f s) was reached: the model built "
                        "so far is kept and no further pass starts (--map-time-limit)", deadline.limit_s)
     elif rescue and mapper in RESCUED and rec.num_reg_images() < num_images:
-        inc_options = dict(options or {}) if mapper == "incremental" else incremental_part(
-            options or {})
+        inc_options = (dict(options or {}) if mapper == "incremental" else {}
+                       if mapper == "gps-seeded" else incremental_part(options or {}))
         first_dir, second = work / "first", work / "second"
         write_model(rec, first_dir)
         second.mkdir()
+        # a gps-seeded model continues over the pairs it was built from: the pairs it left
+        # out (only a fundamental matrix explains them) would bend it
+        seeded_db = work / gps_seeded.CALIBRATED_DB
+        pass_db = seeded_db if mapper == "gps-seeded" and seeded_db.is_file() else Path(database_path)
         rec, decision = rescue_pass.second_pass(
             rec, first_dir, second,
-            lambda out, opts, start: _incremental(Path(database_path), Path(image_dir), out,
+            lambda out, opts, start: _incremental(pass_db, Path(image_dir), out,
                                                   use_priors, random_seed, num_threads, opts,
                                                   num_images, input_path=start,
                                                   fixed_focal=fixed_focal, deadline=deadline),
@@ -412,10 +343,14 @@ def _focal_note(fixed: bool, use_priors: bool, mapper: str, options: Mapping[str
     if choice is not None:
         key, value = choice
         return {"held": not value, "reason": f"mapper option {key}={value}"}
-    if fixed:
+    if fixed and mapper == "gps-seeded" and not hold:
+        why = ("the gps-seeded mapper holds the EXIF focal its GPS seed was built with; "
+               "the lens refinement of --camera-model auto frees it")
+    elif fixed:
         why = "GPS priors and an EXIF focal on every camera; the lens refinement frees it"
     elif mapper == "global":
         why = "the global mapper takes no GPS priors"
+
     elif not hold:
         why = ("refined while mapping (COLMAP's default; --hold-focal with --camera-model auto "
                "holds it)")
