@@ -66,7 +66,8 @@ def test_a_first_attempt_that_cannot_finish_leaves_the_rungs_their_time(survey, 
     elapsed = time.monotonic() - t0
     report = json.loads((out / "report.json").read_text())
     tried = report["recovery"]["tried"]
-    assert [a["attempt"] for a in tried][:3] == ["first", "focal-held", "strong-priors"]
+    # nothing placed: the gps-seeded mapper goes first, then the focal held and strong priors
+    assert [a["attempt"] for a in tried] == ["first", "gps-seeded", "focal-held", "strong-priors"]
     assert "stopped" not in report["recovery"]
     assert tried[0]["seconds"] == pytest.approx(time_limit.FIRST_ATTEMPT_SHARE * limit, abs=2.0)
     assert all(a["registered"] == 12 for a in tried[1:])  # the rungs had time to map it all

@@ -35,7 +35,10 @@ ATTEMPT_KEYS = ("rescue", "mapping_focal", "camera_model", "rolling_shutter", "f
                 "focal_vs_prior", "warnings", "dropped_far_from_gps", "map_time_limit")
 REPORT_KEYS = (*ATTEMPT_KEYS, "steering", "recovery")
 # The rungs, in order; each applies only where it changes something (``_rungs``).
-RUNGS = ("focal-held", "focal-refined", "strong-priors", "without-contradicting")
+RUNGS = ("focal-held", "focal-refined", "gps-seeded", "strong-priors", "without-contradicting")
+# A first attempt that placed fewer than this share of the photos fragmented or stalled: the
+# gps-seeded mapper, which places every photo with GPS and a verified pair, goes first.
+FRAGMENTED_SHARE = 0.8
 MAX_LEFT_OUT_SHARE = 0.3  # "without-contradicting" leaves out at most this share of the photos
 # Each rung gets an equal share of the time the first attempt left (time_limit.FIRST_ATTEMPT_SHARE
 # keeps some); a rung whose share would be shorter than this does not start.
@@ -46,9 +49,10 @@ class _Attempt:
     """One way of mapping the database, into ``folder`` (its model in ``sparse/0``)."""
 
     def __init__(self, name: str, folder: Path, stages: Stages, options: Mapping[str, Any],
-                 hold_focal: bool, deadline: mapping.Deadline | None = None):
+                 hold_focal: bool, deadline: mapping.Deadline | None = None,
+                 mapper: str | None = None):
         self.name, self.folder, self.stages = name, folder, stages
-        self.options, self.hold_focal = dict(options), hold_focal
+        self.options, self.hold_focal, self.mapper = dict(options), hold_focal, mapper
         self.deadline = deadline or mapping.Deadline(None)
         self.rec: pycolmap.Reconstruction | None = None
         self.geo: georef.GeoResult | None = None
@@ -82,7 +86,8 @@ class _Stage:
             with timer.timed("map"):
                 return mapping.run_mapping(self.database_path, self.image_dir, a.model_dir,
                                            use_priors=self.use_priors, verbose=self.verbose,
-                                           options=options, mapper=self.mapper, notes=timer.data,
+                                           options=options, mapper=a.mapper or self.mapper,
+                                           notes=timer.data,
                                            hold_focal=auto and a.hold_focal, deadline=a.deadline)
 
         rec = camera_models.map_and_refine(map_once, a.options, timer, refine_lens=auto,
@@ -172,8 +177,10 @@ def _rank(a: _Attempt) -> tuple:
             float("inf") if median is None else median)
 
 
-def _rungs(first: _Attempt, stage: _Stage, num_images: int) -> list[tuple[str, dict, bool]]:
-    """(name, mapper options, hold focal) of each rung that changes something, in order."""
+def _rungs(first: _Attempt, stage: _Stage, num_images: int
+           ) -> list[tuple[str, dict, bool, str | None]]:
+    """(name, mapper options, hold focal, mapper or None for the stage's) of each rung that
+    changes something, in order."""
     out = []
     auto = stage.camera_model == camera_models.AUTO
     can_hold = auto and mapping.holds_focal(stage.database_path, stage.use_priors)
@@ -181,17 +188,21 @@ def _rungs(first: _Attempt, stage: _Stage, num_images: int) -> list[tuple[str, d
     # first (it does already) and every later rung holds the focal too
     hold = first.hold_focal or (can_hold and focal_ran_away(first.report))
     if can_hold and not first.hold_focal:
-        out.append(("focal-held", first.options, True))
+        out.append(("focal-held", first.options, True, None))
     elif auto and first.hold_focal:
-        out.append(("focal-refined", first.options, False))
-    if stage.use_priors and stage.mapper != "global":
+        out.append(("focal-refined", first.options, False, None))
+    if stage.use_priors and stage.mapper != "gps-seeded" and any(stage.gps.values()):
+        seeded = ("gps-seeded", {}, hold, "gps-seeded")
+        placed = first.report["verdict"]["registered_consistent"]
+        out.insert(0 if placed < FRAGMENTED_SHARE * num_images else len(out), seeded)
+    if stage.use_priors and stage.mapper not in ("global", "gps-seeded"):
         out.append(("strong-priors", {**first.options, "use_robust_loss_on_prior_position": False},
-                    hold))
+                    hold, None))
     off = first.report["verdict"]["inconsistent"]
     if off and len(off) <= MAX_LEFT_OUT_SHARE * num_images and stage.mapper == "incremental":
         with pycolmap.Database.open(str(stage.database_path)) as db:
             keep = sorted(im.name for im in db.read_all_images() if im.name not in off)
-        out.append(("without-contradicting", {**first.options, "image_names": keep}, hold))
+        out.append(("without-contradicting", {**first.options, "image_names": keep}, hold, None))
     return out
 
 
@@ -216,7 +227,7 @@ def _recover(first: _Attempt, stage: _Stage, output_dir: Path, num_images: int,
     only until one is good); the best attempt by ``_rank``."""
     tried, best, stopped = [first], first, None
     rungs = _rungs(first, stage, num_images)
-    for i, (name, options, hold) in enumerate(rungs):
+    for i, (name, options, hold, rung_mapper) in enumerate(rungs):
         share = stage.deadline.share(1 / (len(rungs) - i))  # the rungs left share the time left
         if share.limit_s is not None and share.limit_s < MIN_RUNG_S:
             logger.warning("[recover] %.0f s left of the map stage's time limit for %d more "
@@ -228,7 +239,7 @@ def _recover(first: _Attempt, stage: _Stage, output_dir: Path, num_images: int,
         folder.mkdir(parents=True)
         logger.info("[recover] verdict %s: trying %s%s", best.report["verdict"]["verdict"], name,
                     "" if share.limit_s is None else f" (up to {share.limit_s:.0f} s)")
-        a = stage.attempt(_Attempt(name, folder, Stages(folder), options, hold, share))
+        a = stage.attempt(_Attempt(name, folder, Stages(folder), options, hold, share, rung_mapper))
         tried.append(a)
         if a.rec is not None and _rank(a) < _rank(best):
             best = a
