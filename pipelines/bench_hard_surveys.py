@@ -51,6 +51,9 @@ SURVEYS: dict[str, dict] = {
     "all-at-once": {"texture": "rows", "overlap": 0.55, "sidelap": 0.45, "rolling_shutter": 0.06,
                     "speed": 15.0, "yaw_jitter": 12.0, "tilt_jitter": 4.0, "gps_noise": (4.0, 8.0),
                     "gps_altitude_drift": 30.0, "wrong_gps": 2},
+    # photos in groups of 2-4 shots of a longer flight (8 shots left out between groups), the
+    # camera turned any way (yaw std 60 deg): neighbouring groups overlap only partly
+    "groups-every-heading": {"groups": 8, "yaw_jitter": 60.0},
     # surveys meant to break the mapping, so the verdict is tried where a model is wrong or missing
     "snow": {"texture": "snow"},
     "strips-apart": {"overlap": 0.6, "sidelap": 0.0},
@@ -61,7 +64,8 @@ SURVEYS: dict[str, dict] = {
 # surveys reconstructed with settings of their own (the same photos as the survey named first)
 CORRECTED = {"rolling-shutter-corrected": ("rolling-shutter", {"rolling_shutter_readout": 0.06}),
              "rolling-shutter-strong-corrected": ("rolling-shutter-strong",
-                                                  {"rolling_shutter_readout": 0.1})}
+                                                  {"rolling_shutter_readout": 0.1}),
+             "groups-every-heading-gps-seeded": ("groups-every-heading", {"mapper": "gps-seeded"})}
 # a verdict is honest unless it says good about a model whose median camera error exceeds this
 # many times the GPS prior's horizontal sigma (the verdict issue's gate)
 HONEST_SIGMAS = 3.0

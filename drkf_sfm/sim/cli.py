@@ -65,6 +65,9 @@ def register(subparsers) -> None:
                    help="EXIF altitude error growing linearly to M over the flight (default 0)")
     p.add_argument("--wrong-gps", type=int, default=d.wrong_gps, metavar="N",
                    help="N photos whose EXIF GPS is 80-150 m off (default 0)")
+    p.add_argument("--groups", type=int, default=d.groups, metavar="SKIP",
+                   help="photos in groups of 2-4 consecutive shots of a longer flight, SKIP "
+                        "shots left out between groups (default 0: every shot)")
     p.add_argument("--gps-noise", type=float, nargs=2, default=list(d.gps_noise),
                    metavar=("H", "V"), help="EXIF GPS error std, m (default %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed (default 0)")
@@ -82,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                    relief=args.relief, texture=args.texture, gps_noise=tuple(args.gps_noise),
                    seed=args.seed, rolling_shutter=args.rolling_shutter, speed=args.speed,
                    k1=args.k1, gps_altitude_drift=args.gps_altitude_drift,
-                   wrong_gps=args.wrong_gps)
+                   wrong_gps=args.wrong_gps, groups=args.groups)
     if args.output.exists() and not args.output.is_dir():
         raise UserError(f"the output {args.output} exists and is not a folder")
     truth = simulate(conf, args.output)

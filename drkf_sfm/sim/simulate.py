@@ -65,6 +65,9 @@ class SimConf:
     k1: float | None = None         # radial distortion of an OPENCV lens (default: mild)
     gps_altitude_drift: float = 0.0  # EXIF altitude error growing linearly over the flight (m)
     wrong_gps: int = 0              # photos whose EXIF GPS is 80-150 m off (a glitch)
+    # photos in groups of 2-4 consecutive shots of a longer flight, this many shots skipped
+    # between groups (0: every shot), so neighbouring groups overlap only partly
+    groups: int = 0
     origin: tuple[float, float, float] = (42.6800, -76.9300, 250.0)  # lat, lon, alt of ENU 0
     seed: int = 0
     jpeg_quality: int = 92
@@ -78,6 +81,8 @@ class SimConf:
             raise UserError(f"JPEG quality must be 1-100, not {self.jpeg_quality}")
         if not 0 <= self.rolling_shutter <= 0.2:
             raise UserError(f"rolling-shutter readout must be 0-0.2 s, not {self.rolling_shutter}")
+        if not 0 <= self.groups <= 50:
+            raise UserError(f"--groups (shots skipped between groups) must be 0-50, not {self.groups}")
         if not 0 <= self.wrong_gps <= self.photos:
             raise UserError(f"--wrong-gps must be 0 to the number of photos, not {self.wrong_gps}")
         if self.k1 is not None and (self.camera != "opencv" or not -0.5 <= self.k1 <= 0.5):
@@ -128,6 +133,19 @@ def texture_sources(texture: str | None) -> list[Path]:
     return photos
 
 
+def flight_shots(photos: int, skip: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of the ``photos`` shots kept of a flight: all of them (``skip`` 0), or groups
+    of 2-4 consecutive shots with ``skip`` shots left out between groups."""
+    if skip == 0:
+        return np.arange(photos)
+    keep, i = [], 0
+    while len(keep) < photos:
+        size = int(rng.integers(2, 5))
+        keep.extend(range(i, i + size))
+        i += size + skip
+    return np.array(keep[:photos])
+
+
 class Scene:
     """Terrain, texture, camera and flight plan of one survey, all from the conf."""
 
@@ -150,10 +168,12 @@ class Scene:
             self.texture_source = [named]
         # a texel slightly finer than a photo pixel: no visible magnification blur
         self.texture = GroundTexture(tiles, cell_m=0.8 * 256 * gsd, seed=conf.seed)
-        self.plan: Plan = lawnmower(
-            conf.photos, self.camera, conf.altitude, conf.overlap, conf.sidelap, conf.heading,
+        keep = flight_shots(conf.photos, conf.groups, np.random.default_rng([conf.seed, 3]))
+        plan = lawnmower(
+            keep[-1] + 1, self.camera, conf.altitude, conf.overlap, conf.sidelap, conf.heading,
             np.random.default_rng([conf.seed, 2]), yaw_jitter_deg=conf.yaw_jitter,
             tilt_jitter_deg=conf.tilt_jitter, oblique_deg=conf.oblique)
+        self.plan: Plan = Plan(plan.centres[keep], plan.R[keep], plan.strip[keep])
         self._rays: np.ndarray | None = None
 
     @property
