@@ -111,14 +111,14 @@ def test_a_mapper_without_callbacks_shows_it_is_alive(monkeypatch, capsys, tmp_p
     assert not [t for t in __import__("threading").enumerate() if t.name == "map-heartbeat"]
 
 
-def test_focal_held_at_its_exif_prior_while_mapping(survey, tmp_path):
+def test_focal_held_at_its_exif_prior_while_mapping(survey, tmp_path, monkeypatch):
     """With GPS priors and an EXIF focal on every camera the focal stays at the prior through
     incremental mapping (the lens refinement frees it later); without one it is refined."""
     import shutil
 
     import pycolmap
 
-    from drkf_sfm.sfm import mapping
+    from drkf_sfm.sfm import mapping, mapping_focal
 
     database = survey["out"] / "database.db"
     if not database.is_file():  # this test run alone
@@ -130,6 +130,8 @@ def test_focal_held_at_its_exif_prior_while_mapping(survey, tmp_path):
     notes: dict = {}
     held = mapping.run_mapping(database, survey["images"], tmp_path / "held" / "sparse" / "0",
                                hold_focal=True, notes=notes)
+    # unbounded: on this small flat block the refined focal slides far (see the bound's test)
+    monkeypatch.setattr(mapping_focal, "FOCAL_BOUND", 1e3)
     free = mapping.run_mapping(database, survey["images"], tmp_path / "free" / "sparse" / "0",
                                hold_focal=False)
     assert held.num_reg_images() == free.num_reg_images() == len(survey["truth"].names)
@@ -166,3 +168,36 @@ def test_a_degenerate_lens_trial_is_no_evidence_against_the_exif_focal(survey, t
     assert abs(ratio - 1) < 0.1, report["focal_vs_prior"]
     assert rec.num_reg_images() == len(names)
     assert pose_errors(rec, survey["truth"])["position_rel_altitude"]["median"] < 0.01
+
+
+@pytest.mark.parametrize("bound", [True, False])
+def test_a_trusted_exif_focal_bounds_the_focal_while_mapping(survey, tmp_path, monkeypatch, bound):
+    """Refined freely, this small flat block's focal slides to well under half its (true) EXIF
+    value, depth trading against it; bounded, that pass is mapped again with the EXIF focal
+    held, and the report says how far it ran."""
+    import pycolmap
+
+    from drkf_sfm.sfm import mapping, mapping_focal
+
+    db = survey["out"] / "database.db"
+    if not db.is_file():  # run alone: map once so that the database exists
+        reconstruct.run(survey["images"], survey["out"], **SETTINGS)
+    with pycolmap.Database.open(str(db)) as d:
+        exif = d.read_all_cameras()[0].mean_focal_length()
+    if not bound:
+        monkeypatch.setattr(mapping_focal, "FOCAL_BOUND", 1e3)
+    notes: dict = {}
+    rec = mapping.run_mapping(db, survey["images"], tmp_path / "sparse" / "0", notes=notes,
+                              rescue=False)
+    focal = notes["mapping_focal"]
+    assert focal["bound_x_exif"] == [1 / mapping_focal.FOCAL_BOUND, mapping_focal.FOCAL_BOUND]
+    assert rec is not None and rec.num_reg_images() == len(survey["truth"].names)
+    focals = [c.mean_focal_length() for c in rec.cameras.values()]
+    if bound:
+        assert focal["held"] is True and focal["ran_to_x_exif"] < 0.5, focal
+        assert all(abs(f - exif) < 1e-6 * exif for f in focals), (focals, exif)
+        err = pose_errors(rec, survey["truth"])
+        assert err["position_rel_altitude"]["median"] < 0.03, err
+    else:
+        assert focal["held"] is False and "ran_to_x_exif" not in focal
+        assert min(focals) < 0.5 * exif, (focals, exif)

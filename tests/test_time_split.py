@@ -119,3 +119,27 @@ def test_a_focal_far_from_its_prior_makes_every_rung_hold_it():
     assert map_stage.focal_ran_away({"focal_vs_prior": {"1": {"ratio": 0.5}}})
     assert not map_stage.focal_ran_away({"focal_vs_prior": {"1": {"ratio": 1.04}}})
     assert not map_stage.focal_ran_away({})
+
+
+def test_a_first_attempt_mapped_again_held_gets_no_focal_rung(survey):
+    """The focal bound already mapped the first attempt again with the focal held: no rung
+    holds it once more or frees it to run away again, and every later rung holds it."""
+    from types import SimpleNamespace
+
+    from drkf_sfm.sfm import camera_model
+
+    stage = SimpleNamespace(camera_model=camera_model.AUTO, database_path=survey["database"],
+                            use_priors=True, mapper="incremental", gps={"a.jpg": (1.0, 2.0, 3.0)})
+
+    def rungs(mapping_focal):
+        report = {"verdict": {"registered_consistent": 12, "inconsistent": []},
+                  "mapping_focal": mapping_focal}
+        first = SimpleNamespace(hold_focal=False, options={}, report=report)
+        return map_stage._rungs(first, stage, 12)
+
+    bounded = rungs({"held": True, "ran_to_x_exif": 0.4})
+    assert [r[0] for r in bounded] == ["gps-seeded", "strong-priors"]
+    assert all(r[2] for r in bounded)
+    free = rungs({"held": False})
+    assert [r[0] for r in free] == ["focal-held", "gps-seeded", "strong-priors"]
+    assert not any(r[2] for r in free[1:])

@@ -23,6 +23,9 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 from ..errors import UserError
 from . import gps_seeded
 from .map_progress import Progress, Stall, one_run
+from .mapping_focal import (FIXED_FOCAL, FOCAL_OPTION, focal_bound, focal_note, holds_focal,  # noqa: F401
+                            outside_bound, user_focal_choice)
+from . import mapping_focal
 from . import rescue as rescue_pass
 from .database import set_colmap_verbosity
 from .time_limit import Deadline, database_pixels, default_time_limit  # noqa: F401 (the stage's API)
@@ -39,39 +42,9 @@ MAPPERS = ("incremental", "global", "hierarchical", "gps-seeded")
 # one without (docs/results.md, "Speed"). Mapper options given by the user override these.
 DEFAULT_INCREMENTAL = {"mapper.ba_global_ignore_redundant_points3D": True,
                        "ba_global_function_tolerance": 1e-6}
-# With --hold-focal (GPS priors and an EXIF focal on every camera), the focal length stays at its
-# prior while mapping, and is freed only by the final lens refinement (``camera_model.refine``).
-# Over flat ground focal length and depth trade against each other: the adjustments with priors
-# spent most of their time creeping along that direction, and stopping them earlier (1e-5) let
-# a 2,000-photo simulated block slide to 0.26x its focal; with the focal held, 1e-5 is safe and
-# caliterra maps in half the time (docs/results.md, "Speed"). Not the default: with the focal
-# held, the radial term and the curvature of a flat block trade instead (that block came out
-# domed, 2.5 m median from the truth; 0.27 m with the focal refined), and holding the radial
-# term too misplaced photos of a real, distorting lens by 18 m (lewis; docs/results.md, "The
-# focal and the dome").
-FOCAL_OPTION = "ba_refine_focal_length"
-FIXED_FOCAL = {FOCAL_OPTION: False, "ba_global_function_tolerance": 1e-5}
-
-
-def user_focal_choice(options: Mapping[str, Any] | None) -> tuple[str, Any] | None:
-    """(name, value) of the user's own ``ba_refine_focal_length`` among mapper ``options``
-    (also ``incremental_options.*`` of the hierarchical mapper), None if they set none."""
-    return next(((k, v) for k, v in (options or {}).items()
-                 if k.split(".")[-1] == FOCAL_OPTION), None)
-
-
-def holds_focal(database_path: str | Path, use_priors: bool) -> bool:
-    """Whether mapping keeps the focal at its EXIF prior (``FIXED_FOCAL``): with priors and an
-    EXIF focal on every camera (else COLMAP's guess, 1.2x the long side, must be refined)."""
-    if not use_priors:
-        return False
-    with pycolmap.Database.open(str(database_path)) as db:
-        cameras = db.read_all_cameras()
-    return bool(cameras) and all(c.has_prior_focal_length for c in cameras)
-
-
-def incremental_defaults(fixed_focal: bool) -> dict[str, Any]:
-    return {**DEFAULT_INCREMENTAL, **(FIXED_FOCAL if fixed_focal else {})}
+def incremental_defaults(fixed_focal: bool, bound: Mapping[str, float] | None = None
+                         ) -> dict[str, Any]:
+    return {**DEFAULT_INCREMENTAL, **(FIXED_FOCAL if fixed_focal else dict(bound or {}))}
 
 
 def is_complete(model_dir: str | Path) -> bool:
@@ -134,7 +107,8 @@ def _incremental(database_path: Path, image_dir: Path, work: Path, use_priors: b
         use_robust_loss_on_prior_position=use_priors)
     left = deadline.left() if deadline is not None else None
     limit = {"max_runtime_seconds": left} if left is not None else {}
-    set_options(pipeline, {**incremental_defaults(fixed_focal), **limit, **options})
+    bound = focal_bound(database_path, use_priors)
+    set_options(pipeline, {**incremental_defaults(fixed_focal, bound), **limit, **options})
     start = pycolmap.Reconstruction(str(input_path)).num_reg_images() if input_path else 0
     stall_s = deadline.stall_s() if deadline is not None else None
     stall = Stall(stall_s, num_images, start) if stall_s else None
@@ -180,7 +154,7 @@ def _hierarchical(database_path: Path, image_dir: Path, work: Path, use_priors: 
     if deadline is not None and deadline.left() is not None:
         inc.max_runtime_seconds = deadline.left()  # per cluster: an upper bound, not the total
     inc.use_prior_position = inc.use_robust_loss_on_prior_position = use_priors
-    set_options(inc, incremental_defaults(fixed_focal))
+    set_options(inc, incremental_defaults(fixed_focal, focal_bound(database_path, use_priors)))
     set_options(pipeline, hierarchical_options(pipeline, options),
                 "pycolmap.HierarchicalPipelineOptions")
     return one_run("hierarchical", pycolmap.hierarchical_mapping, database_path, image_dir, work,
@@ -204,6 +178,11 @@ def incremental_part(options: Mapping[str, Any]) -> dict[str, Any]:
     prefix = "incremental_options."
     routed = hierarchical_options(pycolmap.HierarchicalPipelineOptions(), options)
     return {k[len(prefix):]: v for k, v in routed.items() if k.startswith(prefix)}
+
+
+def _largest(models: Mapping[int, pycolmap.Reconstruction]) -> pycolmap.Reconstruction:
+    return models[max(models, key=lambda k: (models[k].num_reg_images(),
+                                             models[k].num_points3D()))]
 
 
 def _non_empty(models: Mapping[int, pycolmap.Reconstruction] | None
@@ -271,11 +250,32 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     fixed_focal = ((hold_focal or mapper == "gps-seeded") and not freed and mapper != "global"
                    and holds_focal(database_path, use_priors))
     if notes is not None:
-        notes["mapping_focal"] = _focal_note(fixed_focal, use_priors, mapper, options or {},
+        notes["mapping_focal"] = focal_note(fixed_focal, use_priors, mapper, options or {},
                                               hold_focal)
+    bounded = (not fixed_focal and not freed and mapper in ("incremental", "hierarchical")
+               and bool(focal_bound(database_path, use_priors)))
+    if bounded and notes is not None:
+        notes["mapping_focal"]["bound_x_exif"] = [1 / mapping_focal.FOCAL_BOUND,
+                                                  mapping_focal.FOCAL_BOUND]
     models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
                                          random_seed, num_threads, options or {}, num_images,
                                          fixed_focal=fixed_focal, deadline=deadline))
+    ran = outside_bound(_largest(models), database_path) if bounded and models else None
+    if ran is not None and not (deadline is not None and deadline.passed()):
+        logger.warning("[map] the focal ran to %.2fx its EXIF value, outside %.2g-%.2gx: not a "
+                       "lens but a wrong model; mapping again with the EXIF focal held", ran,
+                       1 / mapping_focal.FOCAL_BOUND, mapping_focal.FOCAL_BOUND)
+        shutil.rmtree(work, ignore_errors=True)
+        work.mkdir(parents=True)
+        fixed_focal = True
+        models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work,
+                                             use_priors, random_seed, num_threads, options or {},
+                                             num_images, fixed_focal=True, deadline=deadline))
+        if notes is not None:
+            notes["mapping_focal"].update(
+                held=True, ran_to_x_exif=round(ran, 3),
+                reason="the focal ran outside the bound around its EXIF value while mapping: "
+                       "mapped again with it held; the lens refinement frees it")
     out_of_time = deadline is not None and deadline.passed()
     if not models and rescue and mapper == "incremental" and not out_of_time:
         logger.info("[map] no initial pair found; trying once more with a relaxed initial pair "
@@ -293,8 +293,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     if not models:
         logger.warning("Mapping: no model could be built (too few verified matches?).")
         return None
-    best = max(models, key=lambda k: (models[k].num_reg_images(), models[k].num_points3D()))
-    rec = models[best]
+    rec = _largest(models)
     if len(models) > 1:
         logger.warning("Mapping: the images split into %d models; keeping the largest "
                        "(%d images); the others are in %s.", len(models),
@@ -334,29 +333,6 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
                 rec.compute_mean_reprojection_error(),
                 " (GPS priors)" if use_priors and mapper != "global" else "")
     return rec
-
-
-def _focal_note(fixed: bool, use_priors: bool, mapper: str, options: Mapping[str, Any],
-                hold: bool) -> dict[str, Any]:
-    """report.json's ``mapping_focal``: whether the focal stayed at its EXIF prior, and why."""
-    choice = user_focal_choice(options)
-    if choice is not None:
-        key, value = choice
-        return {"held": not value, "reason": f"mapper option {key}={value}"}
-    if fixed and mapper == "gps-seeded" and not hold:
-        why = ("the gps-seeded mapper holds the EXIF focal its GPS seed was built with; "
-               "the lens refinement of --camera-model auto frees it")
-    elif fixed:
-        why = "GPS priors and an EXIF focal on every camera; the lens refinement frees it"
-    elif mapper == "global":
-        why = "the global mapper takes no GPS priors"
-
-    elif not hold:
-        why = ("refined while mapping (COLMAP's default; --hold-focal with --camera-model auto "
-               "holds it)")
-    else:
-        why = "no GPS priors" if not use_priors else "a camera has no EXIF focal"
-    return {"held": fixed, "reason": why}
 
 
 def write_model(rec: pycolmap.Reconstruction, model_dir: str | Path) -> None:
