@@ -38,6 +38,20 @@ COLLINEAR_SIGMAS = 1.0
 DOWN = np.array([0.0, 0.0, -1.0])  # ENU
 NADIR_DEG = 20.0
 DEFAULT_SIGMA_H = 5.0
+# A verified pair contradicts the seeded poses when its relative rotation is further than
+# PAIR_ROTATION_DEG from the averaged rotations', or the direction it sees its partner in is
+# further from the GPS baseline than FRAME_INLIER_DEG or three GPS sigmas across the baseline.
+# Repetitive ground verifies false pairs between photos that share no ground (a simulated
+# survey in groups: 9 calibrated pairs with 29-67 inliers, 103-149 m apart, joined a group to
+# the wrong photos); their rotations can agree with each other, their baselines do not agree
+# with GPS. A group oriented by false pairs makes its own true pairs contradict too, so the
+# weakest go first: those with under WEAK_SHARE of the part's median inliers, else the weakest
+# third; then the part is oriented again, at most PRUNE_ROUNDS times, and only while the
+# contradicting pairs are under MAX_CONTRADICTING of a part's (more: the frame is doubtful).
+PAIR_ROTATION_DEG = 5.0
+PRUNE_ROUNDS = 8
+MAX_CONTRADICTING = 0.5
+WEAK_SHARE = 0.25
 def _keypoints(db: pycolmap.Database, image_id: int) -> np.ndarray:
     return np.asarray(db.read_keypoints(image_id), np.float64)[:, :2]
 
@@ -141,13 +155,15 @@ def _frame_from_baselines(R: Mapping[int, np.ndarray], rel, centres: Mapping[int
         a.append(R[i1].T @ d_cam1 / np.linalg.norm(d_cam1))
         b.append(g / length)
         w.append(length)
-    if len(a) < 2:
+    if len(a) < (1 if collinear else 2):
         return None, 0, len(a)
     a, b, w = np.array(a), np.array(b), np.array(w)
     cos_in = np.cos(np.radians(FRAME_INLIER_DEG))
     rng = np.random.default_rng(0)
     best, best_score = None, -1.0
-    for _ in range(FRAME_TRIALS):
+    if len(a) == 1:  # one baseline and the view direction: nothing to vote on
+        best = np.ones(1, bool)
+    for _ in range(FRAME_TRIALS if len(a) >= 2 else 0):
         s = rng.choice(len(a), 2, replace=False)
         if abs(b[s[0]] @ b[s[1]]) > 0.99:  # parallel baselines fix no rotation about them
             continue
@@ -156,7 +172,7 @@ def _frame_from_baselines(R: Mapping[int, np.ndarray], rel, centres: Mapping[int
         score = w[inl].sum()
         if score > best_score:
             best, best_score = inl, score
-    if best is None or best.sum() < 2:
+    if best is None or best.sum() < (1 if collinear else 2):
         return None, 0, len(a)
     a, b, w = a[best], b[best], w[best]
     if collinear:
@@ -169,21 +185,114 @@ def _frame_from_baselines(R: Mapping[int, np.ndarray], rel, centres: Mapping[int
     return _kabsch(a, b, w), int(best.sum()), len(best)
 
 
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)),
+                                              -1.0, 1.0))))
+
+
+def contradicting_pairs(R: Mapping[int, np.ndarray], G: np.ndarray | None, rel,
+                        centres: Mapping[int, np.ndarray], sigma: float) -> set[tuple[int, int]]:
+    """The pairs of ``rel`` among the oriented images ``R`` (cam from the part's frame; with
+    cam_from_world = R_i G) that contradict them: a relative rotation over PAIR_ROTATION_DEG
+    off, or (with ``G``) a baseline direction off the GPS baseline by more than
+    FRAME_INLIER_DEG or three times ``sigma`` (GPS sigma of a position, m) across it."""
+    bad = set()
+    for (i1, i2), (pose, _) in rel.items():
+        if i1 not in R or i2 not in R:
+            continue
+        rot = pose.rotation.matrix()
+        if _angle_of(rot @ (R[i2] @ R[i1].T).T) > PAIR_ROTATION_DEG:
+            bad.add((i1, i2))
+            continue
+        if G is None or i1 not in centres or i2 not in centres:
+            continue
+        seen = G.T @ (R[i1].T @ (-rot.T @ np.asarray(pose.translation)))
+        g = centres[i2] - centres[i1]
+        length = float(np.linalg.norm(g))
+        if np.linalg.norm(seen) < 1e-9 or length < 1e-6:
+            continue
+        tol = max(FRAME_INLIER_DEG, np.degrees(np.arctan2(3 * np.sqrt(2) * sigma, length)))
+        if _angle(seen, g) > tol:
+            bad.add((i1, i2))
+    return bad
+
+
+def _weakest(found: set[tuple[int, int]], rel, inside: list[tuple[int, int]]
+             ) -> set[tuple[int, int]]:
+    """The contradicting pairs to drop first (``WEAK_SHARE``)."""
+    floor = WEAK_SHARE * float(np.median([rel[e][1] for e in inside]))
+    weak = {e for e in found if rel[e][1] < floor}
+    if weak:
+        return weak
+    ranked = sorted(found, key=lambda e: rel[e][1])
+    return set(ranked[:max(1, len(ranked) // 3)])
+
+
+def _angle_of(rotation: np.ndarray) -> float:
+    """A rotation matrix's angle (degrees)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0))))
+
+
 def seed_poses(rec: pycolmap.Reconstruction, rel, centres: Mapping[int, np.ndarray],
                priors: list[pycolmap.PosePrior]) -> dict[str, Any]:
     """Set each image's pose in ``rec``: GPS centre, orientation averaged per connected part
     of the pair graph and turned into the GPS frame. The largest part's frame comes from its
     baselines; every other part's also from the survey's viewing direction (its baselines are
-    few, or along a line), since nothing else ties it to the rest. What was done, for the
-    report."""
+    few, or along a line), since nothing else ties it to the rest. The pairs that contradict
+    the seeded poses (``contradicting_pairs``) are removed from ``rel`` (a dict, changed in
+    place) and the parts seeded again without them. What was done, for the report."""
+    sigmas = [np.sqrt(p.position_covariance[0, 0]) for p in priors if p.has_position_cov]
+    sigma_h = float(np.median(sigmas)) if sigmas else DEFAULT_SIGMA_H
+    dropped = 0
+    for k in range(PRUNE_ROUNDS + 1):
+        oriented, view = _orient(rec, rel, centres, priors, sigma_h)
+        if k == PRUNE_ROUNDS:
+            break
+        bad = set()
+        for part, R, G, _note in oriented:
+            members = set(part)
+            inside = [e for e in rel if e[0] in members and e[1] in members]
+            found = contradicting_pairs(R, G, {e: rel[e] for e in inside}, centres, sigma_h)
+            if found and len(found) < MAX_CONTRADICTING * len(inside):
+                bad |= _weakest(found, rel, inside)
+        if not bad:
+            break
+        logger.info("[map] gps-seeded: %d verified pair(s) contradict the seeded poses (repetitive "
+                    "ground?); seeding again without them", len(bad))
+        for e in bad:
+            del rel[e]
+        dropped += len(bad)
+    placed = 0
+    for part, R, G, note in oriented:
+        if G is not None:
+            placed += _place(rec, {i: Ri @ G for i, Ri in R.items()}, centres)
+    out = {"parts": [o[3] for o in oriented], "placed": placed, "photos": len(rec.images),
+           "pairs_contradicting": dropped}
+    if view is not None:
+        out["view"] = view.tolist()
+    return out
+
+
+def _orient(rec: pycolmap.Reconstruction, rel, centres: Mapping[int, np.ndarray],
+            priors: list[pycolmap.PosePrior], sigma_h: float) -> tuple[list, np.ndarray | None]:
+    """[(part, R, G or None, note)] for every connected part of 2+ photos, largest first, and
+    the survey's viewing direction (``seed_poses``)."""
     ids = sorted(i for i in rec.images if i in centres)
     parts = [p for p in _components(ids, [e for e in rel if e[0] in centres and e[1] in centres])
              if len(p) >= 2]
-    sigmas = [np.sqrt(p.position_covariance[0, 0]) for p in priors if p.has_position_cov]
-    sigma_h = float(np.median(sigmas)) if sigmas else DEFAULT_SIGMA_H
-    placed, notes, view = 0, [], DOWN  # a drone survey looks down where nothing tells otherwise
-    for k, part in enumerate(parts):
+    out, view = [], DOWN  # a drone survey looks down where nothing tells otherwise
+    k = 0
+    while k < len(parts):
+        part = parts[k]
         R = average_rotations(rec, rel, part, priors)
+        # rotation averaging keeps the best-connected photos; a group joined by one weak pair
+        # is left without a pose: it becomes a part of its own
+        rest = [i for i in part if i not in R]
+        if rest and R:
+            members = set(rest)
+            parts += [p for p in _components(rest, [e for e in rel if e[0] in members
+                                                    and e[1] in members]) if len(p) >= 2]
+            part = sorted(R)
         line = _collinear(np.array([centres[i] for i in part]), sigma_h)
         note = {"photos": len(part), "oriented": len(R), "along_a_line": bool(line)}
         if k == 0 and not line:
@@ -197,13 +306,9 @@ def seed_poses(rec: pycolmap.Reconstruction, rel, centres: Mapping[int, np.ndarr
             if G is not None:
                 note["by_view_direction"] = sorted(R)
         note["placed"] = G is not None
-        notes.append(note)
-        if G is not None:
-            placed += _place(rec, {i: Ri @ G for i, Ri in R.items()}, centres)
-    out = {"parts": notes, "placed": placed, "photos": len(rec.images)}
-    if view is not None:
-        out["view"] = view.tolist()
-    return out
+        out.append((part, R, G, note))
+        k += 1
+    return out, view
 
 
 def level_lines(rec: pycolmap.Reconstruction, seeded: Mapping[str, Any]) -> None:

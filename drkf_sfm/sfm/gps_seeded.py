@@ -96,6 +96,10 @@ def _triangulate(rec: pycolmap.Reconstruction, database_path: Path, image_dir: P
     from .mapping import set_options
 
     options = pycolmap.IncrementalPipelineOptions()
+    # COLMAP ignores tracks seen by two photos only; a group of two shots that overlaps the rest
+    # at a corner would then keep only the few points a third photo sees (a simulated survey in
+    # groups: 190-270 of 2,250 verified), too few to hold it, and be left out
+    options.triangulation.ignore_two_view_tracks = False
     if loose:
         set_options(options, LOOSE)
     work.mkdir(parents=True, exist_ok=True)
