@@ -9,7 +9,10 @@ every photo with GPS and a calibrated verified pair is placed at once, all of it
 2. triangulated with those poses (``triangulate_points``) from the seeding's pairs only
    (``calibrated_copy``), then bundle-adjusted with the GPS position priors
    (``create_pose_prior_bundle_adjuster``), three rounds from loose thresholds to COLMAP's;
-3. photos that see almost none of their neighbours' points (misoriented) left out.
+3. photos that see almost none of their neighbours' points (misoriented) left out;
+4. with a ``rematch.Guide`` (the run's descriptors), the overlapping pairs that verified few
+   inliers matched again inside the windows the model predicts (``rematch``), and the model
+   triangulated and adjusted once more from them.
 
 Parts that share no pair are placed relative to each other by GPS alone, as well as GPS can.
 """
@@ -23,6 +26,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from . import rematch
 from .gps_seed import level_lines, relative_poses, seed_poses
 
 logger = logging.getLogger(__name__)
@@ -111,8 +115,8 @@ CALIBRATED_DB = "calibrated.db"
 
 
 def run(database_path: str | Path, image_dir: str | Path, work: str | Path,
-        refine_focal: bool = True, notes: dict[str, Any] | None = None
-        ) -> dict[int, pycolmap.Reconstruction]:
+        refine_focal: bool = True, notes: dict[str, Any] | None = None,
+        guide: rematch.Guide | None = None) -> dict[int, pycolmap.Reconstruction]:
     """Map the database GPS-seeded (module docstring); ``{0: model}`` or ``{}`` when no photo
     could be placed (no GPS priors, or no part with two oriented photos). The database of
     its pairs is left in ``work/CALIBRATED_DB``, for a second pass over the same pairs."""
@@ -148,6 +152,10 @@ def run(database_path: str | Path, image_dir: str | Path, work: str | Path,
             left_out |= _leave_out_unseen(rec)
         logger.info("[map] gps-seeded round %d: %d photos, %d points, %.3f px", k + 1,
                     rec.num_reg_images(), rec.num_points3D(), rec.compute_mean_reprojection_error())
+    if guide is not None:
+        found = rematch.rematch(rec, database_path, guide)
+        if notes is not None:
+            notes["gps_seeded"]["rematch"] = found
     rec = _triangulate(rec, database_path, image_dir, work / "final", loose=False)
     _adjust(rec, cartesian, refine_focal)
     level_lines(rec, seeded)

@@ -32,7 +32,7 @@ GEOREF_MAX_ERROR = 15.0
 RECOVER = ("auto", "always", "never")
 # What a mapping attempt leaves in its Stages' data, carried over from the attempt kept.
 ATTEMPT_KEYS = ("rescue", "mapping_focal", "camera_model", "rolling_shutter", "focal_at_prior",
-                "focal_vs_prior", "warnings", "dropped_far_from_gps", "map_time_limit")
+                "focal_vs_prior", "warnings", "dropped_far_from_gps", "map_time_limit", "gps_seeded")
 REPORT_KEYS = (*ATTEMPT_KEYS, "steering", "recovery")
 # The rungs, in order; each applies only where it changes something (``_rungs``).
 RUNGS = ("focal-held", "focal-refined", "gps-seeded", "strong-priors", "without-contradicting")
@@ -68,12 +68,12 @@ class _Stage:
     """The settings every attempt shares."""
 
     def __init__(self, database_path, image_dir, gps, use_priors, verbose, max_error, vertical,
-                 mapper, camera_model, gps_sigma_h, settings, deadline, readout_s=0.0):
+                 mapper, camera_model, gps_sigma_h, settings, deadline, readout_s=0.0, guide=None):
         self.database_path, self.image_dir, self.gps = Path(database_path), Path(image_dir), gps
         self.use_priors, self.verbose, self.max_error = use_priors, verbose, max_error
         self.vertical, self.mapper, self.camera_model = vertical, mapper, camera_model
         self.gps_sigma_h, self.settings, self.deadline = gps_sigma_h, settings, deadline
-        self.readout_s = readout_s
+        self.readout_s, self.guide = readout_s, guide
 
     def map(self, a: _Attempt) -> None:
         """Map, refine the lens and compare the focal with its prior, into ``a``."""
@@ -88,7 +88,8 @@ class _Stage:
                                            use_priors=self.use_priors, verbose=self.verbose,
                                            options=options, mapper=a.mapper or self.mapper,
                                            notes=timer.data,
-                                           hold_focal=auto and a.hold_focal, deadline=a.deadline)
+                                           hold_focal=auto and a.hold_focal, deadline=a.deadline,
+                                           guide=self.guide)
 
         rec = camera_models.map_and_refine(map_once, a.options, timer, refine_lens=auto,
                                            out_of_time=a.deadline.passed)
@@ -267,7 +268,8 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                      time_limit_s: float | None = None,
                      recover: str = "auto", ortho: bool = True,
                      ortho_gsd: float | None = None,
-                     rolling_shutter_readout: float = 0.0) -> pycolmap.Reconstruction | None:
+                     rolling_shutter_readout: float = 0.0,
+                     guide: mapping.Guide | None = None) -> pycolmap.Reconstruction | None:
     """Map (unless ``skip_mapping`` and a model exists), geo-register, judge, write the report.
 
     ``camera_model="auto"``: the database holds SIMPLE_RADIAL cameras; after mapping the model
@@ -277,7 +279,8 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
     ``always`` tries them all, ``never`` keeps the first model. ``ortho``, ``ortho_gsd``: the
     surface model and orthophoto of the exports (``export.write_all``).
     ``rolling_shutter_readout``: the sensor's readout time (s); after mapping, every attempt's
-    model is corrected for it (``rolling_shutter.correct``)."""
+    model is corrected for it (``rolling_shutter.correct``). ``guide``: the run's descriptors,
+    for the gps-seeded mapper's guided rematch (``rematch``)."""
     output_dir = Path(output_dir)
     timer = stages or Stages(output_dir)
     with pycolmap.Database.open(str(database_path)) as db:
@@ -287,7 +290,7 @@ def map_and_register(database_path: str | Path, image_dir: str | Path, output_di
                                 if time_limit_s is None else time_limit_s)
     stage = _Stage(database_path, image_dir, gps, use_priors, verbose, max_error, vertical,
                    mapper, camera_model, gps_sigma_h, settings, deadline,
-                   readout_s=rolling_shutter_readout)
+                   readout_s=rolling_shutter_readout, guide=guide)
     # the first attempt leaves the rungs their share of the limit
     first_deadline = deadline if recover == "never" else deadline.share(FIRST_ATTEMPT_SHARE)
     first = _Attempt("first", output_dir, timer, mapper_options or {}, hold_focal, first_deadline)

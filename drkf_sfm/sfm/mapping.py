@@ -27,6 +27,7 @@ from .mapping_focal import (FIXED_FOCAL, FOCAL_OPTION, focal_bound, focal_note, 
                             outside_bound, user_focal_choice)
 from . import mapping_focal
 from . import rescue as rescue_pass
+from .rematch import Guide
 from .database import set_colmap_verbosity
 from .time_limit import Deadline, database_pixels, default_time_limit  # noqa: F401 (the stage's API)
 
@@ -192,14 +193,16 @@ def _non_empty(models: Mapping[int, pycolmap.Reconstruction] | None
 
 def _gps_seeded(database_path: Path, image_dir: Path, work: Path, use_priors: bool,
                 random_seed: int, num_threads: int, options: Mapping[str, Any],
-                num_images: int, fixed_focal: bool = False, deadline: Deadline | None = None) -> dict:
+                num_images: int, fixed_focal: bool = False, deadline: Deadline | None = None,
+                guide: "Guide | None" = None, notes: dict[str, Any] | None = None) -> dict:
     if any(k != FOCAL_OPTION for k in options):  # the focal choice is read by run_mapping
         raise UserError(f"the gps-seeded mapper takes no --mapper-option but {FOCAL_OPTION}")
     if not use_priors:
         raise UserError("the gps-seeded mapper needs GPS priors: photos with EXIF GPS, and "
                         "priors not turned off")
     with tqdm(total=1, desc="[map] gps-seeded SfM", unit="run") as bar:
-        models = gps_seeded.run(database_path, image_dir, work, refine_focal=not fixed_focal)
+        models = gps_seeded.run(database_path, image_dir, work, refine_focal=not fixed_focal,
+                                guide=guide, notes=notes)
         bar.update(1)
     return models
 
@@ -216,7 +219,8 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
                 verbose: bool = False, options: Mapping[str, Any] | None = None,
                 mapper: str = "incremental", rescue: bool = True,
                 notes: dict[str, Any] | None = None, hold_focal: bool = False,
-                deadline: Deadline | None = None) -> pycolmap.Reconstruction | None:
+                deadline: Deadline | None = None, guide: Guide | None = None
+                ) -> pycolmap.Reconstruction | None:
     """Map with ``mapper`` (``MAPPERS``); writes the largest model to ``model_dir`` and
     returns it.
 
@@ -232,6 +236,8 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     refines the lens afterwards, so the focal may stay at its EXIF prior while mapping
     (``FIXED_FOCAL``, ``holds_focal``); what was done goes to ``notes["mapping_focal"]``.
     ``deadline``: the stage's time limit (``Deadline``); past it no further pass starts.
+    ``guide``: the run's descriptors, for the gps-seeded mapper to match weak overlapping pairs
+    again inside the windows its model predicts (``rematch``).
     """
     check_mapper(mapper)
     set_colmap_verbosity(verbose)
@@ -252,6 +258,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     if notes is not None:
         notes["mapping_focal"] = focal_note(fixed_focal, use_priors, mapper, options or {},
                                               hold_focal)
+    extra = {"guide": guide, "notes": notes} if mapper == "gps-seeded" else {}
     bounded = (not fixed_focal and not freed and mapper in ("incremental", "hierarchical")
                and bool(focal_bound(database_path, use_priors)))
     if bounded and notes is not None:
@@ -259,7 +266,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
                                                   mapping_focal.FOCAL_BOUND]
     models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
                                          random_seed, num_threads, options or {}, num_images,
-                                         fixed_focal=fixed_focal, deadline=deadline))
+                                         fixed_focal=fixed_focal, deadline=deadline, **extra))
     ran = outside_bound(_largest(models), database_path) if bounded and models else None
     if ran is not None and not (deadline is not None and deadline.passed()):
         logger.warning("[map] the focal ran to %.2fx its EXIF value, outside %.2g-%.2gx: not a "
@@ -270,7 +277,8 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         fixed_focal = True
         models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work,
                                              use_priors, random_seed, num_threads, options or {},
-                                             num_images, fixed_focal=True, deadline=deadline))
+                                             num_images, fixed_focal=True, deadline=deadline,
+                                             **extra))
         if notes is not None:
             notes["mapping_focal"].update(
                 held=True, ran_to_x_exif=round(ran, 3),

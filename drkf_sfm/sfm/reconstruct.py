@@ -29,7 +29,7 @@ from ..features import confs as feature_confs
 from ..features import h5io
 from ..features.images import image_names
 from . import camera_model as camera_models
-from . import database, georef, mapping
+from . import database, georef, mapping, rematch
 from .map_stage import GEOREF_MAX_ERROR, RECOVER, map_and_register  # noqa: F401 (the stage's API)
 from .output_folder import output_lock, prepare_output
 from .stages import Stages, digest, file_digest
@@ -223,7 +223,8 @@ class _Run:
                                hold_focal=self.conf.hold_focal, gps_sigma_h=self.conf.gps_std[0],
                                time_limit_s=self.conf.map_time_limit, recover=self.conf.recover,
                                ortho=self.conf.ortho, ortho_gsd=self.conf.ortho_gsd,
-                               rolling_shutter_readout=self.conf.rolling_shutter_readout)
+                               rolling_shutter_readout=self.conf.rolling_shutter_readout,
+                               guide=rematch.guide_for(self.conf.matcher, self.paths["features"]))
         if rec is not None:
             self.stages.mark("map", key)
         return rec
