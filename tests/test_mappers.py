@@ -131,7 +131,7 @@ def test_focal_held_at_its_exif_prior_while_mapping(survey, tmp_path, monkeypatc
     held = mapping.run_mapping(database, survey["images"], tmp_path / "held" / "sparse" / "0",
                                hold_focal=True, notes=notes)
     # unbounded: on this small flat block the refined focal slides far (see the bound's test)
-    monkeypatch.setattr(mapping_focal, "FOCAL_BOUND", 1e3)
+    monkeypatch.setattr(mapping_focal, "FOCAL_BOUND", (1e-3, 1e3))
     free = mapping.run_mapping(database, survey["images"], tmp_path / "free" / "sparse" / "0",
                                hold_focal=False)
     assert held.num_reg_images() == free.num_reg_images() == len(survey["truth"].names)
@@ -185,12 +185,12 @@ def test_a_trusted_exif_focal_bounds_the_focal_while_mapping(survey, tmp_path, m
     with pycolmap.Database.open(str(db)) as d:
         exif = d.read_all_cameras()[0].mean_focal_length()
     if not bound:
-        monkeypatch.setattr(mapping_focal, "FOCAL_BOUND", 1e3)
+        monkeypatch.setattr(mapping_focal, "FOCAL_BOUND", (1e-3, 1e3))
     notes: dict = {}
     rec = mapping.run_mapping(db, survey["images"], tmp_path / "sparse" / "0", notes=notes,
                               rescue=False)
     focal = notes["mapping_focal"]
-    assert focal["bound_x_exif"] == [1 / mapping_focal.FOCAL_BOUND, mapping_focal.FOCAL_BOUND]
+    assert focal["bound_x_exif"] == list(mapping_focal.FOCAL_BOUND)
     assert rec is not None and rec.num_reg_images() == len(survey["truth"].names)
     focals = [c.mean_focal_length() for c in rec.cameras.values()]
     if bound:

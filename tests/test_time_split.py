@@ -32,7 +32,8 @@ def survey(tmp_path_factory):
 def test_a_share_never_passes_its_parent():
     stage = Deadline(100)
     first = stage.share(time_limit.FIRST_ATTEMPT_SHARE)
-    assert 66 < first.limit_s <= 66.7 and first.end <= stage.end
+    share = 100 * time_limit.FIRST_ATTEMPT_SHARE
+    assert share - 0.5 < first.limit_s <= share and first.end <= stage.end
     assert stage.share(2.0).end == stage.end  # a share cannot outlast the stage
     assert Deadline(None).share(0.5).limit_s is None and Deadline(None).stall_s() is None
     assert first.stall_s() == max(time_limit.STALL_MIN_S, time_limit.STALL_SHARE * 100)

@@ -36,12 +36,14 @@ ATTEMPT_KEYS = ("rescue", "mapping_focal", "camera_model", "rolling_shutter", "f
 REPORT_KEYS = (*ATTEMPT_KEYS, "steering", "recovery")
 # The rungs, in order; each applies only where it changes something (``_rungs``).
 RUNGS = ("focal-held", "focal-refined", "gps-seeded", "strong-priors", "without-contradicting")
-# A first attempt that placed fewer than this share of the photos fragmented or stalled: the
-# gps-seeded mapper, which places every photo with GPS and a verified pair, goes first.
-FRAGMENTED_SHARE = 0.8
+# A first attempt that placed fewer than this share of the photos (the verdict's own line for
+# photos placed consistently with their GPS) fragmented or stalled: the gps-seeded mapper,
+# which places every photo with GPS and a verified pair, goes first.
+FRAGMENTED_SHARE = 0.9
 MAX_LEFT_OUT_SHARE = 0.3  # "without-contradicting" leaves out at most this share of the photos
-# Each rung gets an equal share of the time the first attempt left (time_limit.FIRST_ATTEMPT_SHARE
-# keeps some); a rung whose share would be shorter than this does not start.
+# The first rung (the one whose cause is visible) gets half the time the first attempt left
+# (time_limit.FIRST_ATTEMPT_SHARE keeps it), each later rung an equal share of what is left
+# when it starts; a rung whose share would be shorter than this does not start.
 MIN_RUNG_S = 5.0
 
 
@@ -232,7 +234,7 @@ def _recover(first: _Attempt, stage: _Stage, output_dir: Path, num_images: int,
     tried, best, stopped = [first], first, None
     rungs = _rungs(first, stage, num_images)
     for i, (name, options, hold, rung_mapper) in enumerate(rungs):
-        share = stage.deadline.share(1 / (len(rungs) - i))  # the rungs left share the time left
+        share = stage.deadline.share(0.5 if i == 0 and len(rungs) > 1 else 1 / (len(rungs) - i))
         if share.limit_s is not None and share.limit_s < MIN_RUNG_S:
             logger.warning("[recover] %.0f s left of the map stage's time limit for %d more "
                            "attempt(s): no further attempt", stage.deadline.left(), len(rungs) - i)

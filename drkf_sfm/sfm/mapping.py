@@ -262,8 +262,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     bounded = (not fixed_focal and not freed and mapper in ("incremental", "hierarchical")
                and bool(focal_bound(database_path, use_priors)))
     if bounded and notes is not None:
-        notes["mapping_focal"]["bound_x_exif"] = [1 / mapping_focal.FOCAL_BOUND,
-                                                  mapping_focal.FOCAL_BOUND]
+        notes["mapping_focal"]["bound_x_exif"] = list(mapping_focal.FOCAL_BOUND)
     models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
                                          random_seed, num_threads, options or {}, num_images,
                                          fixed_focal=fixed_focal, deadline=deadline, **extra))
@@ -271,7 +270,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
     if ran is not None and not (deadline is not None and deadline.passed()):
         logger.warning("[map] the focal ran to %.2fx its EXIF value, outside %.2g-%.2gx: not a "
                        "lens but a wrong model; mapping again with the EXIF focal held", ran,
-                       1 / mapping_focal.FOCAL_BOUND, mapping_focal.FOCAL_BOUND)
+                       *mapping_focal.FOCAL_BOUND)
         shutil.rmtree(work, ignore_errors=True)
         work.mkdir(parents=True)
         fixed_focal = True

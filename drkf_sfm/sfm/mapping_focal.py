@@ -29,8 +29,9 @@ import pycolmap
 FOCAL_OPTION = "ba_refine_focal_length"
 FIXED_FOCAL = {FOCAL_OPTION: False, "ba_global_function_tolerance": 1e-5}
 # Zoom, crop and a wrong sensor width move a trusted EXIF focal by percent; a runaway model
-# by several times.
-FOCAL_BOUND = 2.0
+# by several times. The bound is the verdict's own line for a failed focal (``verdict``,
+# focal_ratio_error 0.5): a pass the verdict would fail for its focal is mapped again held.
+FOCAL_BOUND = (0.5, 1.5)
 
 
 def user_focal_choice(options: Mapping[str, Any] | None) -> tuple[str, Any] | None:
@@ -57,13 +58,13 @@ def _exif_focals(database_path: str | Path) -> dict[int, pycolmap.Camera]:
 
 def focal_bound(database_path: str | Path, use_priors: bool) -> dict[str, float]:
     """COLMAP's focal sanity bounds (``min/max_focal_length_ratio``, shares of the image's long
-    side) at ``1/FOCAL_BOUND`` - ``FOCAL_BOUND`` x the EXIF focal, as mapper options, where the
+    side) at ``FOCAL_BOUND`` (low, high) x the EXIF focal, as mapper options, where the
     focal is trusted (``holds_focal``); empty where it is not."""
     if not holds_focal(database_path, use_priors):
         return {}
     ratios = [c.mean_focal_length() / max(c.width, c.height)
               for c in _exif_focals(database_path).values()]
-    lo, hi = min(ratios) / FOCAL_BOUND, max(ratios) * FOCAL_BOUND
+    lo, hi = min(ratios) * FOCAL_BOUND[0], max(ratios) * FOCAL_BOUND[1]
     return {"min_focal_length_ratio": lo, "max_focal_length_ratio": hi,
             "mapper.min_focal_length_ratio": lo, "mapper.max_focal_length_ratio": hi}
 
@@ -77,7 +78,7 @@ def outside_bound(rec: pycolmap.Reconstruction, database_path: str | Path) -> fl
         if cid not in exif or not exif[cid].has_prior_focal_length:
             continue
         r = cam.mean_focal_length() / exif[cid].mean_focal_length()
-        if not 1 / FOCAL_BOUND <= r <= FOCAL_BOUND and (worst is None or
+        if not FOCAL_BOUND[0] <= r <= FOCAL_BOUND[1] and (worst is None or
                                                          abs(r - 1) > abs(worst - 1)):
             worst = r
     return worst

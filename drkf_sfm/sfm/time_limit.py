@@ -26,8 +26,9 @@ MAP_TIME_REFERENCE_PIXELS = 1600 * 1200
 # recovery rungs (a fragmenting park survey once spent the whole 132 s limit on its first
 # attempt and no rung ran). The default limit is the base formula above times
 # 1 / FIRST_ATTEMPT_SHARE: the first attempt keeps the limit it always had and the rungs get
-# half of it again on top; a user's --map-time-limit is split the same way.
-FIRST_ATTEMPT_SHARE = 2 / 3
+# as much again (at two thirds, a simulated survey in groups left its gps-seeded rung 7 s of
+# the 20 s it needed); a user's --map-time-limit is split the same way.
+FIRST_ATTEMPT_SHARE = 1 / 2
 # A mapping pass whose largest model has not grown for this long is stopped (its models kept):
 # STALL_SHARE of the stage's limit, at least STALL_MIN_S. A mapper that cannot succeed keeps
 # starting small models that never reach the size of the largest; a mapper that progresses
