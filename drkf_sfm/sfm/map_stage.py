@@ -43,7 +43,8 @@ FRAGMENTED_SHARE = 0.9
 MAX_LEFT_OUT_SHARE = 0.3  # "without-contradicting" leaves out at most this share of the photos
 # The first rung (the one whose cause is visible) gets half the time the first attempt left
 # (time_limit.FIRST_ATTEMPT_SHARE keeps it), each later rung an equal share of what is left
-# when it starts; a rung whose share would be shorter than this does not start.
+# when it starts (the gps-seeded rung, which cannot be stopped midway, may use all of it); a
+# rung whose share would be shorter than this does not start.
 MIN_RUNG_S = 5.0
 
 
@@ -234,7 +235,13 @@ def _recover(first: _Attempt, stage: _Stage, output_dir: Path, num_images: int,
     tried, best, stopped = [first], first, None
     rungs = _rungs(first, stage, num_images)
     for i, (name, options, hold, rung_mapper) in enumerate(rungs):
-        share = stage.deadline.share(0.5 if i == 0 and len(rungs) > 1 else 1 / (len(rungs) - i))
+        # the gps-seeded mapper runs once, start to end, and cannot be stopped midway: a share
+        # shorter than it needs would only mark a complete model as cut; what it leaves goes on
+        if rung_mapper == "gps-seeded":
+            fraction = 1.0
+        else:
+            fraction = 0.5 if i == 0 and len(rungs) > 1 else 1 / (len(rungs) - i)
+        share = stage.deadline.share(fraction)
         if share.limit_s is not None and share.limit_s < MIN_RUNG_S:
             logger.warning("[recover] %.0f s left of the map stage's time limit for %d more "
                            "attempt(s): no further attempt", stage.deadline.left(), len(rungs) - i)
