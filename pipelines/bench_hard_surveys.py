@@ -54,6 +54,8 @@ SURVEYS: dict[str, dict] = {
     # photos in groups of 2-4 shots of a longer flight (8 shots left out between groups), the
     # camera turned any way (yaw std 60 deg): neighbouring groups overlap only partly
     "groups-every-heading": {"groups": 8, "yaw_jitter": 60.0},
+    # the same over a park: weak grass beside painted parking lines and autumn trees
+    "park-groups-every-heading": {"groups": 8, "yaw_jitter": 60.0, "texture": "park"},
     # surveys meant to break the mapping, so the verdict is tried where a model is wrong or missing
     "snow": {"texture": "snow"},
     "strips-apart": {"overlap": 0.6, "sidelap": 0.0},
@@ -65,7 +67,9 @@ SURVEYS: dict[str, dict] = {
 CORRECTED = {"rolling-shutter-corrected": ("rolling-shutter", {"rolling_shutter_readout": 0.06}),
              "rolling-shutter-strong-corrected": ("rolling-shutter-strong",
                                                   {"rolling_shutter_readout": 0.1}),
-             "groups-every-heading-gps-seeded": ("groups-every-heading", {"mapper": "gps-seeded"})}
+             "groups-every-heading-gps-seeded": ("groups-every-heading", {"mapper": "gps-seeded"}),
+             "park-groups-every-heading-gps-seeded": ("park-groups-every-heading",
+                                                      {"mapper": "gps-seeded"})}
 # a verdict is honest unless it says good about a model whose median camera error exceeds this
 # many times the GPS prior's horizontal sigma (the verdict issue's gate)
 HONEST_SIGMAS = 3.0

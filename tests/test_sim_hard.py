@@ -77,6 +77,32 @@ def test_snow_has_less_contrast_than_the_cameras_noise():
     assert detail(field.render(0)) > 2 * detail(snow.render(0))
 
 
+def test_a_park_is_weak_grass_with_parking_stalls_that_repeat():
+    """Park tiles: grass with less detail than the procedural ground, and parking lots whose
+    stall lines repeat every 16 texels (one pattern, stall after stall)."""
+    from drkf_sfm.sim.ground import park_tiles, procedural_tiles
+
+    tiles = park_tiles(np.random.default_rng(0), 40)
+    assert all(t.shape == (TILE, TILE, 3) and t.dtype == np.uint8 for t in tiles)
+    grey = [t.astype(np.float32).mean(2) for t in tiles]
+    # a lot: a row of near-white lines; its profile along the row repeats at 16 texels
+    lots = [g for g in grey if (g > 180).sum() > 200]
+    assert lots, "no parking lot in 40 tiles"
+    row = max(range(TILE), key=lambda y: (lots[0][y] > 180).sum())
+    profile = lots[0][row] - lots[0][row].mean()
+    corr = {k: float(profile[:-k] @ profile[k:]) for k in range(8, 40)}  # past a line's width
+    assert max(corr, key=corr.get) == 16
+    # the grass (tiles without a lot or trees) has less fine detail than the procedural ground
+    def detail(g):
+        return float(np.std(g[:, 1:] - g[:, :-1]))
+
+    grass = [detail(g) for t, g in zip(tiles, grey) if (g > 180).sum() == 0 and t[..., 2].max() < 150]
+    field = [detail(t.astype(np.float32).mean(2)) for t in procedural_tiles(np.random.default_rng(0), 10)]
+    assert grass and np.median(grass) < 0.5 * np.median(field)
+    scene = Scene(SimConf(photos=2, seed=1, **{**SMALL, "texture": "park"}))
+    assert scene.texture_source == ["park"] and scene.render(0).shape == (144, 192, 3)
+
+
 def test_a_lens_that_folds_back_is_refused():
     with pytest.raises(UserError, match="folds"):
         SimConf(photos=4, camera="opencv", k1=-0.25, hfov=90).check()

@@ -51,9 +51,10 @@ def register(subparsers) -> None:
                    help="horizontal field of view, degrees (default %(default)s)")
     p.add_argument("--relief", type=float, default=None,
                    help="terrain relief, m (default 6%% of the altitude)")
-    p.add_argument("--texture", default=None, metavar="IMAGE|FOLDER|procedural|rows|snow",
+    p.add_argument("--texture", default=None, metavar="IMAGE|FOLDER|procedural|rows|snow|park",
                    help="photos to texture the ground with, 'procedural', 'rows' (repetitive crop "
-                        "rows) or 'snow' (near featureless) (default: the shared seneca and lewis "
+                        "rows), 'snow' (near featureless) or 'park' (weak grass, painted parking "
+                        "lines, autumn trees) (default: the shared seneca and lewis "
                         "surveys, else procedural)")
     p.add_argument("--rolling-shutter", type=float, default=d.rolling_shutter, metavar="SECONDS",
                    help="sensor readout time, top row first (default 0: global shutter)")

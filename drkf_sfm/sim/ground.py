@@ -178,8 +178,39 @@ def snow_tiles(rng: np.random.Generator, count: int) -> list[np.ndarray]:
     return tiles
 
 
+def park_tiles(rng: np.random.Generator, count: int) -> list[np.ndarray]:
+    """Tiles of a park in autumn (BGR uint8): mown grass (low contrast, fine; few corners),
+    parking lots of painted stall lines (one pattern repeated stall after stall and lot after
+    lot) and clumps of autumn trees; the ground where a held-out survey's matches were weak
+    and repetitive at once. At the simulator's texel (0.8 GSD) a stall is 16 texels wide."""
+    tiles = []
+    for _ in range(count):
+        grass = np.array([45.0, 105.0, 70.0]) + rng.normal(0, 6, 3)         # BGR
+        patches = rng.normal(0, 5, (TILE // 16, TILE // 16, 1))
+        patches = cv2.resize(patches, (TILE, TILE), interpolation=cv2.INTER_CUBIC)[..., None]
+        img = grass + patches + rng.normal(0, 3, (TILE, TILE, 3))
+        if rng.random() < 0.35:  # a parking lot: asphalt, two rows of stalls and a lane
+            x0, y0 = (int(v) for v in rng.integers(0, TILE // 3, 2))
+            x1, y1 = x0 + int(rng.integers(TILE // 2, TILE)), y0 + int(rng.integers(80, 120))
+            asphalt = float(rng.integers(85, 115))
+            img[y0:y1, x0:x1] = asphalt + rng.normal(0, 3, img[y0:y1, x0:x1].shape)
+            for row in (y0 + 4, y1 - 36):
+                for x in range(x0 + 4, x1 - 2, 16):
+                    cv2.rectangle(img, (x, row), (x + 1, row + 32), (225, 225, 225), -1)
+        for _ in range(int(rng.integers(0, 5))):  # autumn trees: orange, red, yellow, green
+            colour = [(30, 90, 200), (40, 40, 170), (40, 180, 210), (40, 90, 50)][int(rng.integers(4))]
+            cx, cy = (int(v) for v in rng.integers(0, TILE, 2))
+            r = int(rng.integers(10, 30))
+            cv2.circle(img, (cx + 3, cy + 3), r, [float(v) * 0.4 for v in grass], -1)  # shadow
+            cv2.circle(img, (cx, cy), r, [float(c) for c in colour], -1)
+            cv2.circle(img, (cx - r // 3, cy - r // 3), r // 2, [min(255.0, c * 1.25) for c in colour], -1)
+        tiles.append(cv2.GaussianBlur(np.clip(img, 0, 255).astype(np.uint8), (3, 3), 0.8))
+    return tiles
+
+
 # named textures that need no photos: name -> tile maker
-NAMED_TEXTURES = {"procedural": procedural_tiles, "rows": crop_row_tiles, "snow": snow_tiles}
+NAMED_TEXTURES = {"procedural": procedural_tiles, "rows": crop_row_tiles, "snow": snow_tiles,
+                  "park": park_tiles}
 
 
 def photo_tiles(paths: Sequence[Path], rng: np.random.Generator, count: int) -> list[np.ndarray]:
