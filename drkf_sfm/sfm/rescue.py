@@ -29,6 +29,11 @@ RELAXED: dict[str, Any] = {
     "mapper.abs_pose_min_inlier_ratio": 0.15,   # [0.25]
     "mapper.max_reg_trials": 6,                 # [3]
     "mapper.init_min_num_inliers": 50,          # [100] for a new model among the leftovers
+    # [True] COLMAP 4 registers a photo that fails 2D-3D from its 2D-2D matches instead; under
+    # these thresholds that spent 6 s a try on a lewis 8-photo subset's one far-off photo and
+    # registered nothing (the whole map stage 46 s against pycolmap's 13 s), and its
+    # registrations are the ones least held by the model
+    "structure_less_registration_fallback": False,
 }
 MAX_ERROR_RISE = 1.05
 # When the first pass finds no initial pair at all. COLMAP relaxes its initial pair twice
