@@ -114,7 +114,7 @@ def test_a_lens_that_folds_back_is_refused():
 def test_a_snow_survey_fails_fast_with_its_reason(tmp_path, capsys):
     """Featureless ground: the learned keypoints match noise, RANSAC alone verifies chance
     geometries, and the mapper used to try them until its time limit. The pairs are told from
-    chance instead, so the run ends `failed` (no model: exit status 1) with each photo's
+    chance instead, so the run ends `failed` (no model: exit status 1; a failed one: 3) with each photo's
     reason, at once."""
     from drkf_sfm import cli
 
@@ -124,7 +124,10 @@ def test_a_snow_survey_fails_fast_with_its_reason(tmp_path, capsys):
     code = cli.main(["reconstruct", str(survey / "images"), "--output", str(out), "--no-ortho"])
     tail = capsys.readouterr().out.strip().splitlines()
     report = json.loads((out / "report.json").read_text())
-    assert code == 1 and report["verdict"]["verdict"] == "failed"
-    assert "FAILED" in tail[-1] and report["registered"] == 0
+    # the gps-seeded rung may place the few photos of the pairs that beat chance, with too few
+    # points to be more than a failed model (exit status 3); else there is none (1)
+    registered = report["registered"]
+    assert report["verdict"]["verdict"] == "failed" and code == (3 if registered else 1)
+    assert "FAILED" in "\n".join(tail[-3:]) and registered < 8
     assert report["timings_s"]["map"] < 10
-    assert len(report["left_out"]) == 8
+    assert len(report["left_out"]) == 8 - registered

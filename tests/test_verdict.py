@@ -119,7 +119,7 @@ def test_the_map_stage_stops_at_its_time_limit_and_says_so(run, tmp_path):
 
 def test_the_default_time_limit_is_recorded(run):
     """1600 x 1200 photos get the reference limit, 20 s + 4 s a photo for the first attempt
-    and half of it again for the rungs."""
+    and as much again for the rungs."""
     import pycolmap
 
     from drkf_sfm.sfm import mapping
@@ -128,19 +128,19 @@ def test_the_default_time_limit_is_recorded(run):
         num_images, pixels = db.num_images(), mapping.database_pixels(db)
     assert pixels == 1600 * 1200
     limit = _real(run)["map_time_limit"]
-    assert limit["limit_s"] == 1.5 * (20.0 + 4.0 * num_images) and not limit["reached"]
+    assert limit["limit_s"] == 2 * (20.0 + 4.0 * num_images) and not limit["reached"]
     assert abs(limit["attempt_limit_s"] - (20.0 + 4.0 * num_images)) < 1.0
 
 
 def test_the_default_time_limit_shrinks_with_the_photos():
     from drkf_sfm.sfm.time_limit import default_time_limit
 
-    # the first attempt's 20 s + 4 s a photo, and half of it again for the rungs
-    assert default_time_limit(30, 1600 * 1200) == default_time_limit(30) == 210.0
-    assert default_time_limit(30, 4000 * 3000) == 210.0  # extraction works at 1600 px at most
-    assert default_time_limit(30, 640 * 480) == 84.0  # 0.4x: 8 s + 1.6 s a photo, 1.5x
-    assert default_time_limit(30, 320 * 240) == 42.0
-    assert default_time_limit(30, 0) == 210.0
+    # the first attempt's 20 s + 4 s a photo, and as much again for the rungs
+    assert default_time_limit(30, 1600 * 1200) == default_time_limit(30) == 280.0
+    assert default_time_limit(30, 4000 * 3000) == 280.0  # extraction works at 1600 px at most
+    assert default_time_limit(30, 640 * 480) == 112.0  # 0.4x: 8 s + 1.6 s a photo, 2x
+    assert default_time_limit(30, 320 * 240) == 56.0
+    assert default_time_limit(30, 0) == 280.0
 
 
 def test_a_failed_check_is_the_first_reason():
