@@ -52,6 +52,8 @@ PAIR_ROTATION_DEG = 5.0
 PRUNE_ROUNDS = 8
 MAX_CONTRADICTING = 0.5
 WEAK_SHARE = 0.25
+
+
 def _keypoints(db: pycolmap.Database, image_id: int) -> np.ndarray:
     return np.asarray(db.read_keypoints(image_id), np.float64)[:, :2]
 
@@ -143,16 +145,14 @@ def _frame_from_baselines(R: Mapping[int, np.ndarray], rel, centres: Mapping[int
     for (i1, i2), (pose, _) in rel.items():
         if i1 not in R or i2 not in R or i1 not in centres or i2 not in centres:
             continue
-        t = np.asarray(pose.translation)
-        rot = pose.rotation.matrix()
-        d_cam1 = -rot.T @ t  # camera 2's centre in camera 1's frame
-        if np.linalg.norm(d_cam1) < 1e-9:
+        seen = _seen_baseline(pose, R[i1])
+        if np.linalg.norm(seen) < 1e-9:
             continue
         g = centres[i2] - centres[i1]
         length = np.linalg.norm(g)
         if length < 1e-6:
             continue
-        a.append(R[i1].T @ d_cam1 / np.linalg.norm(d_cam1))
+        a.append(seen / np.linalg.norm(seen))
         b.append(g / length)
         w.append(length)
     if len(a) < (1 if collinear else 2):
@@ -185,6 +185,12 @@ def _frame_from_baselines(R: Mapping[int, np.ndarray], rel, centres: Mapping[int
     return _kabsch(a, b, w), int(best.sum()), len(best)
 
 
+def _seen_baseline(pose: pycolmap.Rigid3d, R1: np.ndarray) -> np.ndarray:
+    """Camera 2's centre seen from camera 1 (``pose``: cam2_from_cam1), in the frame that
+    camera 1's orientation ``R1`` (cam from frame) is relative to."""
+    return R1.T @ (-pose.rotation.matrix().T @ np.asarray(pose.translation))
+
+
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)),
                                               -1.0, 1.0))))
@@ -200,13 +206,12 @@ def contradicting_pairs(R: Mapping[int, np.ndarray], G: np.ndarray | None, rel,
     for (i1, i2), (pose, _) in rel.items():
         if i1 not in R or i2 not in R:
             continue
-        rot = pose.rotation.matrix()
-        if _angle_of(rot @ (R[i2] @ R[i1].T).T) > PAIR_ROTATION_DEG:
+        if _angle_of(pose.rotation.matrix() @ (R[i2] @ R[i1].T).T) > PAIR_ROTATION_DEG:
             bad.add((i1, i2))
             continue
         if G is None or i1 not in centres or i2 not in centres:
             continue
-        seen = G.T @ (R[i1].T @ (-rot.T @ np.asarray(pose.translation)))
+        seen = G.T @ _seen_baseline(pose, R[i1])
         g = centres[i2] - centres[i1]
         length = float(np.linalg.norm(g))
         if np.linalg.norm(seen) < 1e-9 or length < 1e-6:

@@ -13,6 +13,7 @@ import pycolmap
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+
 class Progress:
     """A tqdm bar of the images registered in the model being built, fed by pycolmap's mapper
     callbacks (called after the initial pair and after each further image is registered), so
@@ -76,7 +77,6 @@ class Stall:
     def __exit__(self, *exc: object) -> None:
         self._done.set()
         self._thread.join()
-
 
 
 HEARTBEAT_S = 5.0  # how often the bar of a mapper without callbacks redraws its elapsed time

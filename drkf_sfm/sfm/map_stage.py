@@ -188,10 +188,9 @@ def _rungs(first: _Attempt, stage: _Stage, num_images: int
     out = []
     auto = stage.camera_model == camera_models.AUTO
     can_hold = auto and mapping.holds_focal(stage.database_path, stage.use_priors)
-    # A focal mapped far from a trusted EXIF prior is a visible cause: the focal-held rung goes
-    # first (it does already) and every later rung holds the focal too
-    # a first attempt whose focal left its bound was mapped again held (``mapping_focal``):
-    # holding it is done, and freeing it would only run away again
+    # A focal mapped far from a trusted EXIF prior is a visible cause: every rung holds the
+    # focal. A first attempt whose focal left its bound was mapped again held
+    # (``mapping_focal``): holding it is done, and freeing it would only run away again
     bounded = "ran_to_x_exif" in (first.report.get("mapping_focal") or {})
     hold = first.hold_focal or bounded or (can_hold and focal_ran_away(first.report))
     if can_hold and not first.hold_focal and not bounded:

@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import pycolmap
-from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..errors import UserError
@@ -200,11 +199,11 @@ def _gps_seeded(database_path: Path, image_dir: Path, work: Path, use_priors: bo
     if not use_priors:
         raise UserError("the gps-seeded mapper needs GPS priors: photos with EXIF GPS, and "
                         "priors not turned off")
-    with tqdm(total=1, desc="[map] gps-seeded SfM", unit="run") as bar:
-        models = gps_seeded.run(database_path, image_dir, work, refine_focal=not fixed_focal,
-                                guide=guide, notes=notes)
-        bar.update(1)
-    return models
+    def seeded(db: str, images: str, out: str, options: dict[str, Any]) -> dict:
+        return gps_seeded.run(db, images, out, **options)
+
+    return one_run("gps-seeded", seeded, database_path, image_dir, work,
+                   {"refine_focal": not fixed_focal, "guide": guide, "notes": notes})
 
 
 _RUNNERS = {"incremental": _incremental, "global": _global, "hierarchical": _hierarchical,
@@ -259,13 +258,17 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         notes["mapping_focal"] = focal_note(fixed_focal, use_priors, mapper, options or {},
                                               hold_focal)
     extra = {"guide": guide, "notes": notes} if mapper == "gps-seeded" else {}
+
+    def run(fixed: bool) -> dict[int, pycolmap.Reconstruction]:
+        return _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
+                                           random_seed, num_threads, options or {}, num_images,
+                                           fixed_focal=fixed, deadline=deadline, **extra))
+
     bounded = (not fixed_focal and not freed and mapper in ("incremental", "hierarchical")
                and bool(focal_bound(database_path, use_priors)))
     if bounded and notes is not None:
         notes["mapping_focal"]["bound_x_exif"] = list(mapping_focal.FOCAL_BOUND)
-    models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work, use_priors,
-                                         random_seed, num_threads, options or {}, num_images,
-                                         fixed_focal=fixed_focal, deadline=deadline, **extra))
+    models = run(fixed_focal)
     ran = outside_bound(_largest(models), database_path) if bounded and models else None
     if ran is not None and not (deadline is not None and deadline.passed()):
         logger.warning("[map] the focal ran to %.2fx its EXIF value, outside %.2g-%.2gx: not a "
@@ -274,10 +277,7 @@ def run_mapping(database_path: str | Path, image_dir: str | Path, model_dir: str
         shutil.rmtree(work, ignore_errors=True)
         work.mkdir(parents=True)
         fixed_focal = True
-        models = _non_empty(_RUNNERS[mapper](Path(database_path), Path(image_dir), work,
-                                             use_priors, random_seed, num_threads, options or {},
-                                             num_images, fixed_focal=True, deadline=deadline,
-                                             **extra))
+        models = run(True)
         if notes is not None:
             notes["mapping_focal"].update(
                 held=True, ran_to_x_exif=round(ran, 3),

@@ -58,11 +58,16 @@ class Deadline:
         left = self.left()
         return Deadline(None if left is None else fraction * left, parent=self)
 
-    def stall_s(self) -> float | None:
-        """How long a pass may go without its largest model growing (None without a limit)."""
+    def root(self) -> "Deadline":
+        """The stage's deadline this one is a share of (itself if none)."""
         root = self
         while root.parent is not None:
             root = root.parent
+        return root
+
+    def stall_s(self) -> float | None:
+        """How long a pass may go without its largest model growing (None without a limit)."""
+        root = self.root()
         if root.limit_s is None:
             return None
         return max(STALL_MIN_S, STALL_SHARE * root.limit_s)
@@ -85,9 +90,7 @@ class Deadline:
     def note(self) -> dict[str, Any]:
         """report.json's ``map_time_limit``: the stage's limit and, for an attempt's share,
         its own; whether it was reached, and how long a stalled pass went without progress."""
-        root = self
-        while root.parent is not None:
-            root = root.parent
+        root = self.root()
         out: dict[str, Any] = {"limit_s": root.limit_s}
         if root is not self:
             out["attempt_limit_s"] = None if self.limit_s is None else round(self.limit_s, 1)
